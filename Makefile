@@ -1,0 +1,24 @@
+# Two entry points (README): `make study` runs the main job, `make test` the test suite.
+# Each builds its own .venv from scratch on a fresh machine (Python 3.11).
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q --upgrade pip
+	$(VENV)/bin/python -m pip install -q -c constraints.txt -e ".[test]"
+	touch $(STAMP)
+
+.PHONY: install study test bench
+install: $(STAMP)
+
+# The paper's planar 2-DOF Monte Carlo study: 30 random pairs, seed 0, T = 4 s.
+study: $(STAMP)
+	$(VENV)/bin/ffjax study --system planar2 --n 30 --seed 0 --time 4 --out results/planar2-n30-seed0
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest -q tests
+
+bench: $(STAMP)
+	$(VENV)/bin/python benchmarks/solve_bench.py

@@ -1,0 +1,119 @@
+"""Command line: ``ffjax reference | solve | study | plot`` (spec §5).  Enables float64."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def _enable_x64():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _common(p: argparse.ArgumentParser, pair: bool = True) -> None:
+    p.add_argument("--system", required=True, help="preset name: planar2 or lemur4")
+    if pair:
+        p.add_argument("--start", type=float, nargs="+", required=True, help="end-effector start point (m)")
+        p.add_argument("--goal", type=float, nargs="+", required=True, help="end-effector goal point (m)")
+    p.add_argument("--time", type=float, default=4.0, help="time of motion T (s)")
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, allow_nan=False))
+
+
+def cmd_reference(args) -> int:
+    from ffjax.reference import reference
+    from ffjax.system import preset
+
+    t = time.perf_counter()
+    out = reference(preset(args.system), args.start, args.goal, args.time)
+    out["wall_s"] = time.perf_counter() - t
+    _print_json(out) if args.json else print(_human(out))
+    return 0
+
+
+def cmd_solve(args) -> int:
+    import ffjax.solve as fs
+    from ffjax.system import preset
+
+    system = preset(args.system)
+    config = fs.SingleShooting(steps=args.steps)
+    t = time.perf_counter()
+    sol = fs.solve(system, args.start, args.goal, args.time, solver=config)
+    rec = sol.to_dicts()[0]
+    out = dict(system=system.name, start=list(args.start), goal=list(args.goal), time=args.time, **rec,
+               steps=args.steps, wall_s=time.perf_counter() - t)
+    _print_json(out) if args.json else print(_human(out))
+    return 0 if out["converged"] else 1
+
+
+def cmd_study(args) -> int:
+    from ffjax.study import run_study
+
+    summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
+                        out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps)
+    print(json.dumps(summary, indent=2, allow_nan=False))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from ffjax.plot import plot_pair
+
+    files = plot_pair(args.system, args.start, args.goal, args.time, args.out, steps=args.steps)
+    print("\n".join(files))
+    return 0
+
+
+def _human(d: dict) -> str:
+    return "\n".join(f"{k:>24s}: {v}" for k, v in d.items())
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="ffjax", description="Optimal trajectories of free-floating space manipulators")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reference", help="straight-line reference of one pair (spec §3)")
+    _common(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reference)
+
+    p = sub.add_parser("solve", help="torque-optimal trajectory of one pair")
+    _common(p)
+    p.add_argument("--steps", type=int, default=200, help="RK4 steps of the extremal")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("study", help="Monte Carlo study over random or given pairs")
+    _common(p, pair=False)
+    p.add_argument("--n", type=int, default=None, help="number of random pairs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pairs", default=None, help="CSV with start_x,start_y[,start_z],goal_x,goal_y[,goal_z]")
+    p.add_argument("--out", required=True)
+    p.add_argument("--chunk", type=int, default=32, help="pairs per vmapped chunk")
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("plot", help="paper-style figures of one pair")
+    _common(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--steps", type=int, default=200)
+    p.set_defaults(func=cmd_plot)
+
+    args = parser.parse_args(argv)
+    _enable_x64()
+    try:
+        return args.func(args)
+    except (ValueError, NotImplementedError) as err:
+        print(f"ffjax: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

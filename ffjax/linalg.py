@@ -1,0 +1,58 @@
+"""Unrolled dense factorizations for the tiny matrices of the hot loop.
+
+``jnp.linalg.solve`` on batches of 5x5 or 10x10 matrices dispatches to LAPACK-style
+kernels with per-matrix overhead that dominates on CPU under ``vmap``.  These loops are
+unrolled at trace time (the size is static) into scalar arithmetic that XLA fuses and
+vectorizes over the batch.  Differentiable by ordinary autodiff.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+def cholesky_solve(a: Array, b: Array) -> Array:
+    """Solve ``a x = b`` for a symmetric positive-definite ``a`` (m, m); ``b`` (m,) or (m, k)."""
+    m = a.shape[0]
+    low = [[None] * m for _ in range(m)]
+    for j in range(m):
+        s = a[j, j] - sum(low[j][k] * low[j][k] for k in range(j))
+        d = jnp.sqrt(s)
+        low[j][j] = d
+        for i in range(j + 1, m):
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / d
+    y = []
+    for i in range(m):
+        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
+    return jnp.stack(x)
+
+
+# Tiny products as broadcast-multiply-and-sum.  XLA fuses these into loops; the
+# equivalent dot_generals, once vmapped over the tangents of a Jacobian, become batched
+# matmuls with per-batch kernel overhead that measured 10-20x slower on CPU.
+
+
+def mm(a: Array, b: Array) -> Array:
+    """``a @ b`` for (..., m, k) x (..., k, p)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def mv(a: Array, v: Array) -> Array:
+    """``a @ v`` for (..., m, k) x (..., k)."""
+    return jnp.sum(a * v[..., None, :], axis=-1)
+
+
+def tmv(a: Array, v: Array) -> Array:
+    """``a.T @ v`` for (..., k, m) x (..., k)."""
+    return jnp.sum(a * v[..., :, None], axis=-2)
+
+
+def tmm(a: Array, b: Array) -> Array:
+    """``a.T @ b`` for (..., k, m) x (..., k, p)."""
+    return jnp.sum(a[..., :, :, None] * b[..., :, None, :], axis=-3)

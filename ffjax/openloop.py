@@ -1,0 +1,38 @@
+"""Open-loop re-integration of a torque history with the plain forward dynamics.
+
+The independent part of the ``converged`` check (spec §2): the optimal torques, sampled
+with their time derivatives at the solver's nodes and interpolated by cubic Hermite
+polynomials (fourth-order accurate), drive the forward dynamics alone (no costates) with
+RK4 at a finer step.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ffjax import ocp
+from ffjax.integrate import rk4
+
+Array = jax.Array
+
+
+def hermite(t_nodes: Array, u: Array, udot: Array, t) -> Array:
+    """Cubic Hermite interpolation of ``u`` (K, n) with slopes ``udot`` on a uniform grid."""
+    h = t_nodes[1] - t_nodes[0]
+    k = jnp.clip(jnp.floor((t - t_nodes[0]) / h).astype(jnp.int32), 0, t_nodes.shape[0] - 2)
+    s = (t - t_nodes[k]) / h
+    h00 = 2 * s**3 - 3 * s**2 + 1
+    h10 = s**3 - 2 * s**2 + s
+    h01 = -2 * s**3 + 3 * s**2
+    h11 = s**3 - s**2
+    return h00 * u[k] + h10 * h * udot[k] + h01 * u[k + 1] + h11 * h * udot[k + 1]
+
+
+def replay(problem: ocp.Problem, t_nodes: Array, u: Array, udot: Array, steps: int) -> Array:
+    """Final state ``x(tf)`` from ``x0`` under the interpolated torques, ``steps`` RK4 steps."""
+
+    def rhs(t, x):
+        return ocp.dynamics(problem, x, hermite(t_nodes, u, udot, t), t)
+
+    return rk4(rhs, problem.x0, 0.0, problem.duration, steps)

@@ -1,0 +1,185 @@
+"""Single shooting for the PMP boundary value problem, with Newton-type root finders.
+
+Unknowns ``z = [lam(t0), nu]`` (2 n_q + n_psi).  The residual integrates the state-costate
+system (eq 31) from ``[x0, lam(t0)]`` with fixed-step RK4 and returns
+``[psi(x(tf)), lam(tf) - (d psi/dx)^T nu]`` (square: 2 n_q + n_psi equations).
+
+Root finders (fields of small solver objects, one ``solve_shooting`` entry point):
+
+* :class:`LevenbergMarquardt` (default): dense Jacobian by forward mode with all tangents
+  vectorized, Marquardt-scaled damping.  With tens of unknowns this measured far faster
+  than matrix-free Krylov steps and converges from poorer guesses than plain Newton.
+* :class:`NewtonKrylov`: matrix-free Newton with ``jax.linearize`` Jacobian-vector
+  products, GMRES linear solves and a backtracking line search; the path for large unknown
+  counts.
+
+Both run in ``lax.while_loop`` with capped iterations and report per-lane result codes, so a
+vmapped batch keeps every member's own status.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from ffjax import ocp
+from ffjax.integrate import rk4
+
+Array = jax.Array
+
+
+class RESULTS:
+    """Result codes of a root find (``int`` inside jit)."""
+
+    successful = 0
+    max_steps_reached = 1
+    nonfinite = 2
+    stagnated = 3
+
+    names = {0: "successful", 1: "max_steps_reached", 2: "nonfinite", 3: "stagnated"}
+
+
+def split_unknowns(problem: ocp.Problem, z: Array) -> tuple[Array, Array]:
+    nx = problem.n_state
+    return z[:nx], z[nx:]
+
+
+def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool = False):
+    """Integrate ``y = [x, lam]`` over ``[0, tf]`` from ``[x0, lam0]`` with RK4."""
+    y0 = jnp.concatenate([problem.x0, lam0])
+    return rk4(lambda t, y: ocp.extremal_rhs(problem, t, y), y0, 0.0, problem.duration, steps, save=save)
+
+
+def shooting_residual(problem: ocp.Problem, z: Array, steps: int) -> Array:
+    """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu]`` for the unknowns ``z = [lam0, nu]``."""
+    lam0, nu = split_unknowns(problem, z)
+    y = integrate_extremal(problem, lam0, steps)
+    nx = problem.n_state
+    x_f, lam_f = y[:nx], y[nx:]
+    return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
+
+
+def value_and_jacobian(fun, z: Array) -> tuple[Array, Array]:
+    """``fun(z)`` and its dense Jacobian, all tangents in one vectorized forward pass."""
+    r, lin = jax.linearize(fun, z)
+    jac = jax.vmap(lin, out_axes=1)(jnp.eye(z.shape[0], dtype=z.dtype))
+    return r, jac
+
+
+@dataclasses.dataclass(frozen=True)
+class LevenbergMarquardt:
+    """Dense Levenberg-Marquardt with Marquardt scaling and Nielsen's damping update."""
+
+    max_iterations: int = 40
+    tol: float = 1e-9  # max |residual|
+    initial_damping: float = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class NewtonKrylov:
+    """Matrix-free Newton: GMRES on ``J d = -r`` with JVPs, backtracking line search."""
+
+    max_iterations: int = 40
+    tol: float = 1e-9
+    gmres_restart: int = 30
+    gmres_tol: float = 1e-12
+    max_backtracks: int = 12
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RootResult:
+    z: Array
+    residual: Array  # () max |r|
+    iterations: Array  # () int
+    result: Array  # () int, RESULTS code
+
+
+def _finish(z, r, it, stalled, tol):
+    res = jnp.max(jnp.abs(r))
+    code = jnp.where(
+        ~jnp.all(jnp.isfinite(r)) | ~jnp.all(jnp.isfinite(z)),
+        RESULTS.nonfinite,
+        jnp.where(res <= tol, RESULTS.successful, jnp.where(stalled, RESULTS.stagnated, RESULTS.max_steps_reached)),
+    )
+    return RootResult(z=z, residual=jnp.where(jnp.isfinite(res), res, jnp.inf), iterations=it, result=code)
+
+
+def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt) -> RootResult:
+    """Solve ``fun(z) = 0`` (square) by Levenberg-Marquardt.
+
+    Each iteration evaluates the residual and its dense Jacobian at the current point and
+    one trial residual, so the compiled loop holds one Jacobian and one residual graph."""
+    inf = jnp.asarray(jnp.inf, z0.dtype)
+
+    def cond(s):
+        z, r, mu, fac, it, stalled, done = s
+        return ~done & (it < solver.max_iterations) & ~stalled
+
+    def body(s):
+        z, _, mu, fac, it, _, _ = s
+        r, j = value_and_jacobian(fun, z)
+        done = ~jnp.all(jnp.isfinite(r)) | (jnp.max(jnp.abs(r)) <= solver.tol)
+        a = j.T @ j
+        g = j.T @ r
+        scale = jnp.maximum(jnp.diag(a), 1e-12 * jnp.max(jnp.diag(a)))
+        step = jnp.linalg.solve(a + mu * jnp.diag(scale), -g)
+        r_new = fun(z + step)
+        f, f_new = 0.5 * r @ r, 0.5 * r_new @ r_new
+        predicted = 0.5 * step @ (mu * scale * step - g)
+        rho = (f - f_new) / jnp.maximum(predicted, 1e-300)
+        accept = ~done & jnp.isfinite(f_new) & (f_new < f)
+        mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        z = jnp.where(accept, z + step, z)
+        r_out = jnp.where(accept, r_new, r)
+        mu = jnp.where(accept, mu_acc, mu * fac)
+        fac = jnp.where(accept, 2.0, fac * 2.0)
+        stalled = ~done & (mu > 1e16)
+        # An accepted step that meets the tolerance ends the loop without another Jacobian.
+        done = done | (accept & (jnp.max(jnp.abs(r_new)) <= solver.tol))
+        return z, r_out, mu, fac, it + jnp.where(done & ~accept, 0, 1), stalled, done
+
+    init = (z0, jnp.full((z0.shape[0],), inf), jnp.asarray(solver.initial_damping, z0.dtype),
+            jnp.asarray(2.0, z0.dtype), jnp.asarray(0), jnp.asarray(False), jnp.asarray(False))
+    z, r, _, _, it, stalled, _ = jax.lax.while_loop(cond, body, init)
+    return _finish(z, r, it, stalled, solver.tol)
+
+
+def newton_krylov(fun, z0: Array, solver: NewtonKrylov) -> RootResult:
+    """Solve ``fun(z) = 0`` by matrix-free Newton-GMRES with a backtracking line search."""
+
+    def cond(s):
+        z, r, it, stalled = s
+        return (jnp.max(jnp.abs(r)) > solver.tol) & (it < solver.max_iterations) & jnp.all(jnp.isfinite(r)) & ~stalled
+
+    def body(s):
+        z, r, it, _ = s
+        _, lin = jax.linearize(fun, z)
+        step, _ = jax.scipy.sparse.linalg.gmres(lin, -r, tol=solver.gmres_tol, atol=0.0, restart=solver.gmres_restart, maxiter=2, solve_method="batched")
+        f = r @ r
+
+        def ls_cond(c):
+            alpha, r_try, k = c
+            return ~(jnp.isfinite(r_try @ r_try) & (r_try @ r_try < (1.0 - 1e-4 * alpha) * f)) & (k < solver.max_backtracks)
+
+        def ls_body(c):
+            alpha, _, k = c
+            alpha = 0.5 * alpha
+            return alpha, fun(z + alpha * step), k + 1
+
+        alpha, r_new, k = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0, z.dtype), fun(z + step), jnp.asarray(0)))
+        ok = jnp.isfinite(r_new @ r_new) & (r_new @ r_new < f)
+        return jnp.where(ok, z + alpha * step, z), jnp.where(ok, r_new, r), it + 1, ~ok
+
+    z, r, it, stalled = jax.lax.while_loop(cond, body, (z0, fun(z0), jnp.asarray(0), jnp.asarray(False)))
+    return _finish(z, r, it, stalled, solver.tol)
+
+
+def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=LevenbergMarquardt()) -> RootResult:
+    """Single shooting from the guess ``z0 = [lam0, nu]`` with ``steps`` RK4 steps."""
+    fun = lambda z: shooting_residual(problem, z, steps)  # noqa: E731
+    if isinstance(solver, NewtonKrylov):
+        return newton_krylov(fun, z0, solver)
+    return levenberg_marquardt(fun, z0, solver)
