@@ -7,7 +7,7 @@ notebooks, tests) enable float64.
 from ffjax.ocp import Problem, hamiltonian, optimal_control, torque_norm
 from ffjax.reference import StraightLine, reference, straight_line
 from ffjax.shooting import RESULTS, LevenbergMarquardt, NewtonKrylov
-from ffjax.solve import SingleShooting, Solution, Trajectory, solve
+from ffjax.solution import SingleShooting, Solution, Trajectory, solve
 from ffjax.system import System, lemur4, make_system, planar2, preset
 
 __all__ = [

@@ -38,7 +38,7 @@ def cmd_reference(args) -> int:
 
 
 def cmd_solve(args) -> int:
-    import ffjax.solve as fs
+    import ffjax.solution as fs
     from ffjax.system import preset
 
     system = preset(args.system)

@@ -131,6 +131,15 @@ def make_problem(system: System, x0, goal, duration, cost=ocp.torque_norm, cost_
 # --- the jitted, vmapped stages --------------------------------------------------------
 
 
+def _over_batch(one, *args):
+    """``jax.vmap(one)(*args)``; a batch of one runs unbatched (vmap of size 1 measured 3x
+    slower on CPU: its batched tiny matmuls cost more than the plain ones)."""
+    if jax.tree.leaves(args)[0].shape[0] == 1:
+        out = one(*jax.tree.map(lambda a: a[0], args))
+        return jax.tree.map(lambda a: a[None], out)
+    return jax.vmap(one)(*args)
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def _prepare(problems: ocp.Problem, starts: Array, config: SingleShooting):
     """Straight line and linear-adjoint guess for a batch of problems."""
@@ -139,15 +148,17 @@ def _prepare(problems: ocp.Problem, starts: Array, config: SingleShooting):
         nq = p.system.n_q
         ref = straight_line(p.system, p.x0[:nq], start, p.goal, p.duration, steps=config.reference_steps)
         z0 = linear_adjoint_guess(p, ref.t, jnp.concatenate([ref.q, ref.qd], axis=1), ref.u)
-        z0 = jnp.where(jnp.all(jnp.isfinite(z0)), z0, jnp.zeros_like(z0))
+        # A singular straight line gives no guess: NaN ends its root find at once (result
+        # "nonfinite") instead of holding the whole vmapped loop for max_iterations.
+        z0 = jnp.where(jnp.all(jnp.isfinite(z0)) & ~ref.singular, z0, jnp.nan)
         return ref.cost, ref.peak_torque, ref.singular, z0
 
-    return jax.vmap(one)(problems, starts)
+    return _over_batch(one, problems, starts)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def _shoot(problems: ocp.Problem, z0: Array, config: SingleShooting) -> shooting.RootResult:
-    return jax.vmap(lambda p, z: shooting.solve_shooting(p, z, config.steps, config.root))(problems, z0)
+    return _over_batch(lambda p, z: shooting.solve_shooting(p, z, config.steps, config.root), problems, z0)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -183,7 +194,7 @@ def _finalize(problems: ocp.Problem, z: Array, config: SingleShooting):
         )
         return ys[-1, -1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
 
-    return jax.vmap(one)(problems, z)
+    return _over_batch(one, problems, z)
 
 
 # --- the entry point -------------------------------------------------------------------

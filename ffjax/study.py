@@ -1,0 +1,247 @@
+"""Monte Carlo endpoint studies: random or given pairs, chunked, resumable, sharded.
+
+* Pairs come from ``--n/--seed`` (uniform in the system's box, spec §4) or a CSV file.
+* Pairs are solved in vmapped chunks of a fixed size (the last one padded), so every chunk
+  reuses one compiled program.  The batch axis is sharded over all local devices with
+  ``jax.sharding`` (several GPUs, or CPU devices from
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=N``), padded to a multiple of them.
+* Each finished chunk is appended to ``results.csv`` (flushed and fsynced) before the next
+  starts; ``--resume`` continues after the last complete chunk.  ``study.json`` records the
+  configuration; a results folder that does not match it is refused, never overwritten.
+* Unreachable pairs are reported in the results (``reference = unreachable``), not crashed
+  on.  Unconverged pairs stay in the results with ``converged = false`` and are excluded
+  from the statistics, as are pairs with a singular straight line (counted apart).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+
+import jax
+import numpy as np
+
+from ffjax import solution as fs
+from ffjax.ik import initial_state, inverse_kinematics
+from ffjax.system import System, preset
+
+BOXES = {
+    "planar2": (np.array([0.4, 0.2]), np.array([1.0, 0.8])),  # paper, Section 4
+    "lemur4": (np.array([0.6, -0.3, 0.3]), np.array([1.0, 0.1, 0.7])),  # spec §4
+}
+PAPER = {"planar2": dict(mean_reduction=0.494, min_reduction=0.1967, n=30)}
+
+
+def columns(system: System) -> list[str]:
+    ax = "xyz"[: system.n_task]
+    return (["index"] + [f"start_{a}" for a in ax] + [f"goal_{a}" for a in ax]
+            + ["reference", "converged", "cost_straight", "cost_optimal", "reduction", "residual", "iterations",
+               "peak_torque", "path"])
+
+
+def random_pairs(system_name: str, n: int, seed: int) -> np.ndarray:
+    lo, hi = BOXES[system_name]
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(lo, hi, size=(n, 2, lo.shape[0]))
+    return pts.reshape(n, -1)
+
+
+def read_pairs(path: str, system: System) -> np.ndarray:
+    ax = "xyz"[: system.n_task]
+    need = [f"start_{a}" for a in ax] + [f"goal_{a}" for a in ax]
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in need if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: header must contain {','.join(need)}; missing {missing}")
+        rows = []
+        for line, row in enumerate(reader, start=2):
+            try:
+                vals = [float(row[c]) for c in need]
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}, line {line}: malformed row {row}") from None
+            if not np.all(np.isfinite(vals)):
+                raise ValueError(f"{path}, line {line}: non-finite value in {row}")
+            rows.append(vals)
+    if not rows:
+        raise ValueError(f"{path}: no pairs")
+    return np.asarray(rows)
+
+
+def _reachable(system: System, start, goal) -> bool:
+    try:
+        initial_state(system, start)
+        inverse_kinematics(system, goal, "goal point")
+        return True
+    except ValueError:
+        return False
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def _device_sharding(batch: int):
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return None
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("pairs",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pairs"))
+
+
+def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.SingleShooting, chunk: int) -> list[dict]:
+    """Solve one chunk of pairs (padded to ``chunk`` lanes, sharded over local devices)."""
+    k = system.n_task
+    ok = np.array([_reachable(system, p[:k], p[k:]) for p in pairs])
+    recs: list[dict | None] = [None] * len(pairs)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        sub = pairs[idx]
+        sub = np.concatenate([sub, np.repeat(sub[:1], chunk - sub.shape[0], axis=0)])
+        starts, goals = sub[:, :k], sub[:, k:]
+        x0 = fs.validate_pairs(system, starts, goals, duration)
+        sharding = _device_sharding(chunk)
+        if sharding is not None:
+            x0, starts, goals = (jax.device_put(a, sharding) for a in (x0, starts, goals))
+        sol = fs._solve_batch(system, x0, starts, goals, duration, config, fs.ocp.torque_norm, True)
+        for j, d in zip(idx, sol.to_dicts()[: idx.size]):
+            recs[j] = d
+    for j in np.flatnonzero(~ok):
+        recs[j] = dict(reference="unreachable", converged=False, cost_straight=None, cost_optimal=None, reduction=None,
+                       residual=None, iterations=0, peak_torque=None, path="none")
+    return recs
+
+
+def summarize(rows: list[dict], system_name: str, wall_s: float, compile_s: float | None) -> dict:
+    conv = [r for r in rows if r["converged"] == "true"]
+    sing = [r for r in rows if r["reference"] == "singular"]
+    red = np.array([float(r["reduction"]) for r in conv if r["reduction"] != ""])
+    out = dict(
+        system=system_name, n=len(rows), n_converged=len(conv), n_unconverged=len(rows) - len(conv),
+        n_reference_singular=len(sing), n_unreachable=sum(r["reference"] == "unreachable" for r in rows),
+        n_in_statistics=int(red.size),
+        mean_reduction=float(red.mean()) if red.size else None,
+        min_reduction=float(red.min()) if red.size else None,
+        max_reduction=float(red.max()) if red.size else None,
+        median_reduction=float(np.median(red)) if red.size else None,
+        n_robust_path=sum(r["path"] == "continuation" for r in rows),
+        wall_s=wall_s, pairs_per_s=len(rows) / wall_s if wall_s > 0 else None, compile_s=compile_s,
+        devices=[str(d) for d in jax.local_devices()],
+    )
+    if system_name in PAPER:
+        out["paper"] = PAPER[system_name]
+    return out
+
+
+def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
+              chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200) -> dict:
+    system = preset(system_name)
+    if (n is None) == (pairs_file is None):
+        raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
+    pairs = random_pairs(system_name, n, seed) if pairs_file is None else read_pairs(pairs_file, system)
+    ndev = len(jax.local_devices())
+    chunk = max(1, min(chunk, len(pairs)))
+    chunk = int(math.ceil(chunk / ndev) * ndev)
+    config = fs.SingleShooting(steps=steps)
+    meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None,
+                pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
+                pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)))
+    os.makedirs(out, exist_ok=True)
+    meta_path, res_path = os.path.join(out, "study.json"), os.path.join(out, "results.csv")
+    cols = columns(system)
+    done_rows: list[dict] = []
+    if os.path.exists(meta_path) or os.path.exists(res_path):
+        if not resume:
+            raise ValueError(f"{out} already holds a study; use --resume to continue it or choose another --out")
+        try:
+            with open(meta_path) as fh:
+                old = json.load(fh)
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{out}: study.json is missing or corrupt ({err}); refusing to resume") from None
+        diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k != "chunk"}
+        if diff:
+            raise ValueError(f"{out} holds a different study (mismatch in {diff}); refusing to resume")
+        done_rows = _read_results(res_path, cols)
+    else:
+        with open(meta_path, "w") as fh:
+            json.dump(meta, fh, indent=2)
+        with open(res_path, "w", newline="") as fh:
+            csv.writer(fh).writerow(cols)
+
+    bar = _progress(len(pairs), len(done_rows), quiet)
+    t0 = time.perf_counter()
+    compile_s = None
+    k = system.n_task
+    for lo in range(len(done_rows), len(pairs), chunk):
+        hi = min(lo + chunk, len(pairs))
+        tc = time.perf_counter()
+        recs = solve_chunk(system, pairs[lo:hi], duration, config, chunk)
+        if compile_s is None:
+            compile_s = time.perf_counter() - tc  # first chunk: compile + solve
+        rows = []
+        for i, (p, r) in enumerate(zip(pairs[lo:hi], recs)):
+            vals = [lo + i] + list(p[:k]) + list(p[k:]) + [r["reference"], r["converged"], r["cost_straight"],
+                                                          r["cost_optimal"], r["reduction"], r["residual"], r["iterations"],
+                                                          r["peak_torque"], r["path"]]
+            rows.append([_fmt(float(v)) if isinstance(v, (np.floating,)) else _fmt(v) for v in vals])
+        with open(res_path, "a", newline="") as fh:
+            csv.writer(fh).writerows(rows)
+            fh.flush()
+            os.fsync(fh.fileno())
+        done_rows.extend(dict(zip(cols, r)) for r in rows)
+        bar(hi, sum(r["converged"] == "true" for r in done_rows))
+    wall = time.perf_counter() - t0
+    all_rows = _read_results(res_path, cols)
+    summary = summarize(all_rows, system_name, wall, compile_s)
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump(summary, fh, indent=2)
+    try:
+        from ffjax.plot import study_figures
+
+        summary["figures"] = study_figures(all_rows, system_name, out)
+    except Exception as err:  # figures must never lose the results
+        summary["figures_error"] = str(err)
+    return summary
+
+
+def _read_results(path: str, cols: list[str]) -> list[dict]:
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header != cols:
+            raise ValueError(f"{path}: unexpected header {header}; refusing to resume")
+        rows = []
+        for line, r in enumerate(reader, start=2):
+            if len(r) != len(cols):
+                raise ValueError(f"{path}, line {line}: corrupt row {r}; refusing to resume")
+            rows.append(dict(zip(cols, r)))
+    for i, r in enumerate(rows):
+        if int(r["index"]) != i:
+            raise ValueError(f"{path}: rows out of order at line {i + 2}; refusing to resume")
+    return rows
+
+
+def _progress(total: int, start: int, quiet: bool):
+    import sys
+
+    t0 = time.perf_counter()
+
+    def update(done: int, n_conv: int):
+        if quiet:
+            return
+        el = time.perf_counter() - t0
+        rate = (done - start) / el if el > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        print(f"\r[ffjax study] {done}/{total} pairs  {rate:.2f} pairs/s  converged {n_conv}  ETA {eta:.0f} s",
+              end="\n" if done == total else "", file=sys.stderr, flush=True)
+
+    return update

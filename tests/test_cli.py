@@ -1,0 +1,54 @@
+"""The command-line contract (spec §5) and the study's input handling."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ffjax.study import random_pairs, read_pairs
+from ffjax.system import planar2
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "ffjax.cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_reference_json_contract():
+    out = run_cli("reference", "--system", "planar2", "--start", "0.5", "0.3", "--goal", "0.8", "0.6", "--time", "4", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["reference"] == "ok"
+    assert d["cost_straight"] > 0 and d["peak_torque"] > 0
+    assert d["final_position_error"] < 1e-9 and d["final_velocity_error"] < 1e-9
+
+
+def test_cli_reports_bad_input_clearly():
+    out = run_cli("reference", "--system", "planar2", "--start", "3", "0", "--goal", "0.8", "0.6", "--json")
+    assert out.returncode == 2
+    assert "start point [3.0, 0.0] is unreachable" in out.stderr
+    out = run_cli("solve", "--system", "nope", "--start", "0.5", "0.3", "--goal", "0.8", "0.6", "--json")
+    assert out.returncode == 2 and "unknown system 'nope'" in out.stderr
+
+
+def test_random_pairs_lie_in_the_paper_rectangle_and_are_seeded():
+    a = random_pairs("planar2", 50, 0)
+    assert a.shape == (50, 4)
+    assert np.all(a[:, [0, 2]] >= 0.4) and np.all(a[:, [0, 2]] <= 1.0)
+    assert np.all(a[:, [1, 3]] >= 0.2) and np.all(a[:, [1, 3]] <= 0.8)
+    np.testing.assert_array_equal(a, random_pairs("planar2", 50, 0))
+
+
+def test_pairs_file_errors(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("start_x,start_y,goal_x,goal_y\n0.5,0.3,0.8,0.6\n0.5,abc,0.8,0.6\n")
+    with pytest.raises(ValueError, match=r"bad.csv, line 3: malformed row"):
+        read_pairs(str(bad), planar2())
+    hdr = tmp_path / "hdr.csv"
+    hdr.write_text("sx,sy,gx,gy\n0.5,0.3,0.8,0.6\n")
+    with pytest.raises(ValueError, match="header must contain start_x,start_y,goal_x,goal_y"):
+        read_pairs(str(hdr), planar2())
+    good = tmp_path / "good.csv"
+    good.write_text("start_x,start_y,goal_x,goal_y\n0.5,0.3,0.8,0.6\n3.0,0.3,0.8,0.6\n")
+    np.testing.assert_array_equal(read_pairs(str(good), planar2()), [[0.5, 0.3, 0.8, 0.6], [3.0, 0.3, 0.8, 0.6]])

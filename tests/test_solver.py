@@ -1,0 +1,153 @@
+"""Optimal trajectories: necessary conditions by autodiff, single shooting, checks of
+optimality independent of the shooting code.  One batch of 4 planar2 pairs (one with a
+singular straight line) is solved once for the module, with 100 RK4 steps."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.interpolate import CubicSpline
+
+from ffjax import dynamics as dyn
+from ffjax import ocp, shooting
+from ffjax import solution as fs
+from ffjax.kinematics import end_effector_position, end_effector_velocity
+from ffjax.system import planar2
+
+SYSTEM = planar2()
+STARTS = np.array([[0.5, 0.3], [0.5, 0.3], [0.45, 0.7], [0.9, 0.25]])
+GOALS = np.array([[0.8, 0.6], [0.9, 0.7], [0.85, 0.4], [0.6, 0.75]])
+CONFIG = fs.SingleShooting(steps=100, reference_steps=50)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return fs.solve(SYSTEM, STARTS, GOALS, 4.0, solver=CONFIG)
+
+
+def test_batch_converges_and_beats_straight_line(batch):
+    recs = batch.to_dicts()
+    assert [r["reference"] for r in recs] == ["ok", "singular", "ok", "ok"]
+    for r in recs:
+        assert r["converged"], r
+        assert r["residual"] <= 1e-9
+        assert r["openloop_position_error"] <= 1e-6 and r["openloop_velocity_error"] <= 1e-6
+    for r in (recs[0], recs[2], recs[3]):
+        assert r["path"] == "single_shooting"
+        assert r["cost_optimal"] <= r["cost_straight"]
+        assert 0.0 < r["reduction"] < 1.0
+    assert recs[1]["path"] == "continuation" and recs[1]["reduction"] is None
+
+
+def test_batch_lanes_independent_of_their_companions(batch):
+    """Each pair solved in a batch of copies of itself equals its lane in the mixed batch."""
+    for i in (0, 2):
+        alone = fs.solve(SYSTEM, np.repeat(STARTS[i : i + 1], 4, 0), np.repeat(GOALS[i : i + 1], 4, 0), 4.0, solver=CONFIG)
+        a, b = alone.to_dicts()[0], batch.to_dicts()[i]
+        assert a["iterations"] == b["iterations"]
+        assert a["cost_optimal"] == pytest.approx(b["cost_optimal"], rel=1e-12)
+        np.testing.assert_allclose(np.asarray(alone.unknowns[0]), np.asarray(batch.unknowns[i]), rtol=1e-10, atol=1e-12)
+
+
+def _forward_numpy(system):
+    f = jax.jit(lambda q, qd, u: dyn.forward_dynamics(system, q, qd, u))
+    n = system.n_q
+    return lambda x, u: np.concatenate([x[n:], np.asarray(f(x[:n], x[n:], u))])
+
+
+def test_optimal_torques_reach_goal_with_independent_adaptive_integrator(batch):
+    """DOP853 at rtol 1e-12 with a cubic spline of the torque samples: no costates, no RK4."""
+    fwd = _forward_numpy(SYSTEM)
+    for i in (0, 3):
+        tr = jax.tree.map(lambda a: np.asarray(a[i]), batch.trajectory)
+        spline = CubicSpline(tr.t, tr.u, axis=0)
+        x0 = np.concatenate([tr.q[0], tr.qd[0]])
+        sol = solve_ivp(lambda t, x: fwd(x, spline(t)), (0.0, 4.0), x0, method="DOP853", rtol=1e-12, atol=1e-13)
+        q, qd = sol.y[: SYSTEM.n_q, -1], sol.y[SYSTEM.n_q :, -1]
+        assert np.linalg.norm(np.asarray(end_effector_position(SYSTEM, q)) - GOALS[i]) < 1e-6
+        assert np.linalg.norm(np.asarray(end_effector_velocity(SYSTEM, q, qd))) < 1e-6
+
+
+def test_feasible_perturbations_never_lower_the_cost(batch):
+    """u + eps * (d + corrections): the corrections (4 smooth modes, Newton) restore psi = 0."""
+    i = 0
+    tr = jax.tree.map(lambda a: jnp.asarray(np.asarray(a[i])), batch.trajectory)
+    prob = fs.make_problem(SYSTEM, jnp.concatenate([tr.q[0], tr.qd[0]]), jnp.asarray(GOALS[i]), 4.0)
+    t_nodes = tr.t
+    n = SYSTEM.n_joints
+    tau = t_nodes / 4.0
+    modes = jnp.stack([jnp.sin(np.pi * (k + 1) * tau) for k in range(2)])  # (2, K)
+    corr = jnp.stack([modes[a][:, None] * jnp.eye(n)[b] for a in range(2) for b in range(n)])  # (4, K, n)
+    rng = np.random.default_rng(1)
+
+    def rollout(u_nodes):
+        def rhs(t, y):
+            u = jax.vmap(lambda col: jnp.interp(t, t_nodes, col), in_axes=1)(u_nodes)
+            return jnp.concatenate([ocp.dynamics(prob, y[:-1], u, t), 0.5 * jnp.dot(u, u)[None]])
+
+        from ffjax.integrate import rk4
+
+        y = rk4(rhs, jnp.concatenate([prob.x0, jnp.zeros(1)]), 0.0, 4.0, 400)
+        return y[-1], ocp.terminal_function(prob, y[:-1])
+
+    rollout = jax.jit(rollout)
+
+    def feasible(u_nodes):
+        c = jnp.zeros(corr.shape[0])
+        for _ in range(6):
+            jac = jax.jacfwd(lambda cc: rollout(u_nodes + jnp.tensordot(cc, corr, 1))[1])(c)
+            c = c - jnp.linalg.solve(jac, rollout(u_nodes + jnp.tensordot(c, corr, 1))[1])
+        cost, psi = rollout(u_nodes + jnp.tensordot(c, corr, 1))
+        return float(cost), float(jnp.max(jnp.abs(psi)))
+
+    base, psi0 = feasible(tr.u)
+    for trial in range(3):
+        d = jnp.asarray(rng.normal(size=tr.u.shape)) * jnp.sin(np.pi * (trial + 3) * tau)[:, None]
+        d = d * 0.05 * jnp.max(jnp.abs(tr.u))
+        for eps in (1.0, -1.0, 0.5):
+            cost, psi = feasible(tr.u + eps * d)
+            assert psi < 1e-10
+            assert cost >= base - 1e-12 * base
+    assert psi0 < 1e-9
+
+
+def test_costates_equal_finite_differences_of_hamiltonian():
+    prob = fs.make_problem(SYSTEM, jnp.zeros(10), jnp.array([0.8, 0.6]), 4.0)
+    rng = np.random.default_rng(2)
+    nx = prob.n_state
+    for _ in range(3):
+        x = jnp.asarray(rng.normal(0, 0.5, nx))
+        lam = jnp.asarray(rng.normal(0, 1.0, nx))
+
+        def h_star(xx):  # minimized Hamiltonian: total derivative = partial (envelope)
+            return ocp.hamiltonian(prob, xx, ocp.optimal_control(prob, xx, lam, 0.0), lam, 0.0)
+
+        lam_dot = np.asarray(ocp.extremal_rhs(prob, 0.0, jnp.concatenate([x, lam]))[nx:])
+        eps = 1e-6
+        fd = np.array([(h_star(x + eps * e) - h_star(x - eps * e)) / (2 * eps) for e in np.eye(nx)])
+        np.testing.assert_allclose(-lam_dot, fd, rtol=1e-6, atol=1e-8)
+        # dH/du = 0 at the control of eq 29
+        u = ocp.optimal_control(prob, x, lam, 0.0)
+        g = jax.grad(lambda uu: ocp.hamiltonian(prob, x, uu, lam, 0.0))(u)
+        assert np.abs(np.asarray(g)).max() < 1e-12
+
+
+def test_hamiltonian_constant_along_extremal(batch):
+    i = 0
+    prob = fs.make_problem(SYSTEM, jnp.concatenate([batch.trajectory.q[i, 0], batch.trajectory.qd[i, 0]]), jnp.asarray(GOALS[i]), 4.0)
+    ys = shooting.integrate_extremal(prob, batch.unknowns[i, : prob.n_state], CONFIG.steps, save=True)
+    nx = prob.n_state
+    t = np.linspace(0.0, 4.0, CONFIG.steps + 1)
+    h = np.array([float(ocp.hamiltonian(prob, y[:nx], ocp.optimal_control(prob, y[:nx], y[nx:], tt), y[nx:], tt)) for y, tt in zip(ys[::10], t[::10])])
+    scale = float(np.max(np.abs(np.asarray(batch.trajectory.u[i])) ** 2))
+    assert np.abs(h - h[0]).max() < 1e-6 * scale
+
+
+def test_solve_rejects_bad_input_before_computing():
+    with pytest.raises(ValueError, match=r"goal point \[2.0, 2.0\] is unreachable"):
+        fs.solve(SYSTEM, [0.5, 0.3], [2.0, 2.0], 4.0)
+    with pytest.raises(ValueError, match="must have 2 coordinates each for planar2"):
+        fs.solve(SYSTEM, [0.5, 0.3, 0.0], [0.8, 0.6, 0.0], 4.0)
+    with pytest.raises(ValueError, match="shorter than the two 1.25 s ramps"):
+        fs.solve(SYSTEM, [0.5, 0.3], [0.8, 0.6], 2.0)
