@@ -6,8 +6,8 @@ system (eq 31) from ``[x0, lam(t0)]`` with fixed-step RK4 and returns
 
 Root finders (fields of small solver objects, one ``solve_shooting`` entry point):
 
-* :class:`LevenbergMarquardt` (default): dense Jacobian by forward mode with all tangents
-  vectorized, Marquardt-scaled damping.  With tens of unknowns this measured far faster
+* :class:`LevenbergMarquardt` (default): dense Jacobian (forward differences of the flow
+  by default, or forward-mode autodiff), all directions vectorized, Marquardt-scaled damping.  With tens of unknowns this measured far faster
   than matrix-free Krylov steps and converges from poorer guesses than plain Newton.
 * :class:`NewtonKrylov`: matrix-free Newton with ``jax.linearize`` Jacobian-vector
   products, GMRES linear solves and a backtracking line search; the path for large unknown
@@ -61,15 +61,29 @@ def shooting_residual(problem: ocp.Problem, z: Array, steps: int) -> Array:
     return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
 
 
-def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int) -> tuple[Array, Array]:
+def flow_and_sensitivity(problem: ocp.Problem, lam0: Array, steps: int, difference: bool) -> tuple[Array, Array]:
+    """``y(tf)`` and ``d y(tf) / d lam0``: forward-mode autodiff (exact), or forward
+    differences with relative steps ``1e-7 max(1, |lam0_i|)`` computed as one vmapped
+    integration of ``2 n_q + 1`` lanes."""
+    flow = lambda l0: integrate_extremal(problem, l0, steps)  # noqa: E731
+    if not difference:
+        return value_and_jacobian(flow, lam0)
+    eps = 1e-7 * jnp.maximum(1.0, jnp.abs(lam0))
+    dirs = jnp.concatenate([jnp.zeros((1, lam0.shape[0]), lam0.dtype), jnp.diag(eps)])
+    ys = jax.vmap(lambda d: flow(lam0 + d))(dirs)
+    return ys[0], (ys[1:] - ys[0]).T / eps[None, :]
+
+
+def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference: bool = False) -> tuple[Array, Array]:
     """The shooting residual and its dense Jacobian.
 
-    Only ``lam0`` is propagated through the integration (2 n_q forward-mode tangents,
-    vectorized); ``nu`` enters the residual only through the transversality condition at
-    ``tf``, whose derivatives come from autodiff of the terminal function alone."""
+    Only ``lam0`` is propagated through the integration (2 n_q directions, vectorized);
+    ``nu`` enters the residual only through the transversality condition at ``tf``, whose
+    derivatives come from autodiff of the terminal function alone.  The residual itself is
+    always exact; the Jacobian only steers the Newton steps."""
     nx = problem.n_state
     lam0, nu = split_unknowns(problem, z)
-    y_f, dy = value_and_jacobian(lambda l0: integrate_extremal(problem, l0, steps), lam0)
+    y_f, dy = flow_and_sensitivity(problem, lam0, steps, difference)
     x_f, lam_f = y_f[:nx], y_f[nx:]
     dx, dlam = dy[:nx], dy[nx:]
     psi, dpsi_dx = value_and_jacobian(lambda xx: ocp.terminal_function(problem, xx), x_f)
@@ -93,11 +107,19 @@ def value_and_jacobian(fun, z: Array) -> tuple[Array, Array]:
 
 @dataclasses.dataclass(frozen=True)
 class LevenbergMarquardt:
-    """Dense Levenberg-Marquardt with Marquardt scaling and Nielsen's damping update."""
+    """Dense Levenberg-Marquardt with Marquardt scaling and Nielsen's damping update.
+
+    ``difference_jacobian``: forward differences of the flow instead of forward-mode
+    autodiff for the Jacobian.  The residual (hence every reported number and the
+    converged test) is exact either way.  On planar2 (100 steps, one pair, 2-core CPU)
+    differences measured 0.13 s per Jacobian against 0.35 s, and 14 s to compile against
+    44 s, because the tangent of the state-costate right-hand side (itself a second
+    derivative of the dynamics) is a graph several times larger."""
 
     max_iterations: int = 20
     tol: float = 1e-9  # max |residual|
     initial_damping: float = 1e-6
+    difference_jacobian: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,4 +227,4 @@ def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=Levenberg
     fun = lambda z: shooting_residual(problem, z, steps)  # noqa: E731
     if isinstance(solver, NewtonKrylov):
         return newton_krylov(fun, z0, solver)
-    return levenberg_marquardt(fun, z0, solver, lambda z: residual_and_jacobian(problem, z, steps))
+    return levenberg_marquardt(fun, z0, solver, lambda z: residual_and_jacobian(problem, z, steps, solver.difference_jacobian))
