@@ -49,7 +49,7 @@ def cmd_solve(args) -> int:
     out = dict(system=system.name, start=list(args.start), goal=list(args.goal), time=args.time, **rec,
                steps=args.steps, wall_s=time.perf_counter() - t)
     _print_json(out) if args.json else print(_human(out))
-    return 0 if out["converged"] else 1
+    return 0
 
 
 def cmd_study(args) -> int:

@@ -12,12 +12,13 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
-_NODE = jnp.array([0.0, 0.5, 0.5, 1.0])  # stage times, fraction of h
-_PREV = jnp.array([0.0, 0.5, 0.5, 1.0])  # stage input y + _PREV[i] * h * k_{i-1}
-_WEIGHT = jnp.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+_NODE = np.array([0.0, 0.5, 0.5, 1.0])  # stage times, fraction of h
+_PREV = np.array([0.0, 0.5, 0.5, 1.0])  # stage input y + _PREV[i] * h * k_{i-1}
+_WEIGHT = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
 
 
 def _axpy(a, x, y):
@@ -34,7 +35,8 @@ def rk4_step(f: Callable, t, y, h):
         k = f(t + node * h, _axpy(prev * h, k_prev, y))
         return (k, _axpy(weight, k, acc)), None
 
-    (_, acc), _ = jax.lax.scan(stage, (zero, zero), (_NODE, _PREV, _WEIGHT))
+    coef = tuple(jnp.asarray(c, dtype=jnp.result_type(float)) for c in (_NODE, _PREV, _WEIGHT))
+    (_, acc), _ = jax.lax.scan(stage, (zero, zero), coef)
     return _axpy(h, acc, y)
 
 

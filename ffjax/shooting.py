@@ -116,7 +116,10 @@ class LevenbergMarquardt:
     44 s, because the tangent of the state-costate right-hand side (itself a second
     derivative of the dynamics) is a graph several times larger."""
 
-    max_iterations: int = 20
+    # A vmapped while_loop runs every lane until the slowest stops.  From the straight-line
+    # guess planar2 pairs took 8 to about 30 iterations (some more: those go to the robust
+    # mode), so the cap bounds the cost of the slowest lane.
+    max_iterations: int = 30
     tol: float = 1e-9  # max |residual|
     initial_damping: float = 1e-6
     difference_jacobian: bool = True

@@ -54,7 +54,7 @@ class SingleShooting:
     check_refine: int = 2  # open-loop replay at steps * check_refine
     check_tol: float = 1e-6  # m and m/s
     robust: bool = True  # continuation for singular or failed lanes
-    continuation_steps: int = 4
+    continuation_steps: int = 3
 
 
 @jax.tree_util.register_dataclass
