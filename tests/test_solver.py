@@ -17,7 +17,7 @@ from ffjax.system import planar2
 
 SYSTEM = planar2()
 STARTS = np.array([[0.5, 0.3], [0.5, 0.3], [0.45, 0.7], [0.9, 0.25]])
-GOALS = np.array([[0.8, 0.6], [0.9, 0.7], [0.6, 0.55], [0.6, 0.75]])
+GOALS = np.array([[0.8, 0.6], [0.9, 0.7], [0.6, 0.55], [0.75, 0.45]])
 CONFIG = fs.SingleShooting(steps=100, reference_steps=50)
 
 
