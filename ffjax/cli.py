@@ -56,7 +56,8 @@ def cmd_study(args) -> int:
     from ffjax.study import run_study
 
     summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
-                        out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps)
+                        out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps,
+                        robust=not args.no_robust)
     print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
@@ -98,6 +99,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-robust", action="store_true", help="skip the continuation retry of failed pairs")
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("plot", help="paper-style figures of one pair")

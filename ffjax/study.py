@@ -143,7 +143,7 @@ def summarize(rows: list[dict], system_name: str, wall_s: float, compile_s: floa
 
 
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
-              chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200) -> dict:
+              chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True) -> dict:
     system = preset(system_name)
     if (n is None) == (pairs_file is None):
         raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
@@ -151,8 +151,8 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     ndev = len(jax.local_devices())
     chunk = max(1, min(chunk, len(pairs)))
     chunk = int(math.ceil(chunk / ndev) * ndev)
-    config = fs.SingleShooting(steps=steps)
-    meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None,
+    config = fs.SingleShooting(steps=steps, robust=robust)
+    meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None, robust=robust,
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
                 pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)))
     os.makedirs(out, exist_ok=True)
