@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 import warnings
 
 import jax
@@ -236,8 +235,7 @@ def solve(system: System, start, goal, duration=4.0, *, solver: SingleShooting =
 
 
 def _problems(system, x0, goals, duration, cost, quad):
-    b = x0.shape[0]
-    return jax.vmap(lambda x, g: make_problem(system, x, g, duration, cost, quad))(jnp.asarray(x0), jnp.asarray(goals)) if b else None
+    return jax.vmap(lambda x, g: make_problem(system, x, g, duration, cost, quad))(jnp.asarray(x0), jnp.asarray(goals))
 
 
 def _solve_batch(system, x0, starts, goals, duration, config, cost, quad) -> Solution:
@@ -305,10 +303,3 @@ def _continuation(system, x0, starts, goals, duration, config, cost, quad, lanes
         ok = ok & good
         z = np.where(good[:, None], np.asarray(root.z), z)
     return (z[:k], np.asarray(root.residual)[:k], np.asarray(root.result)[:k], total_it[:k], ok[:k])
-
-
-def timed_solve(*args, **kwargs) -> tuple[Solution, float]:
-    t = time.perf_counter()
-    sol = solve(*args, **kwargs)
-    jax.block_until_ready(sol)
-    return sol, time.perf_counter() - t

@@ -90,7 +90,7 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _device_sharding(batch: int):
+def _device_sharding():
     devices = jax.local_devices()
     if len(devices) == 1:
         return None
@@ -109,7 +109,7 @@ def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.S
         sub = np.concatenate([sub, np.repeat(sub[:1], chunk - sub.shape[0], axis=0)])
         starts, goals = sub[:, :k], sub[:, k:]
         x0 = fs.validate_pairs(system, starts, goals, duration)
-        sharding = _device_sharding(chunk)
+        sharding = _device_sharding()
         if sharding is not None:
             x0, starts, goals = (jax.device_put(a, sharding) for a in (x0, starts, goals))
         sol = fs._solve_batch(system, x0, starts, goals, duration, config, fs.ocp.torque_norm, True)
