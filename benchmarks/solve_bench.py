@@ -1,6 +1,6 @@
 """Throughput of ffjax.solve on planar2: pairs/s per batch size, compile time apart.
 
-    .venv/bin/python benchmarks/solve_bench.py [--sizes 1 10 100] [--steps 100]
+    .venv/bin/python benchmarks/solve_bench.py [--sizes 1 10 100] [--steps 200]
 
 Compile time is measured with ``lower().compile()`` of each stage for the batch size; run
 time is the second call (compiled).  Results go to benchmarks/results/solve_bench.json.
@@ -22,6 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ffjax import solution as fs  # noqa: E402
+from ffjax.constant import Constant  # noqa: E402
 from ffjax.study import random_pairs  # noqa: E402
 from ffjax.system import planar2  # noqa: E402
 
@@ -44,23 +45,23 @@ def regular_pairs(n: int, seed: int = 0) -> np.ndarray:
 
 def bench(size: int, steps: int, pairs: np.ndarray) -> dict:
     system = planar2()
-    cfg = fs.SingleShooting(steps=steps, reference_steps=50, robust=False)
+    cfg = fs.SingleShooting(steps=steps, robust=False)
     starts, goals = pairs[:size, :2], pairs[:size, 2:]
     x0 = fs.validate_pairs(system, starts, goals, 4.0)
-    probs = fs._problems(system, x0, goals, 4.0, fs.ocp.torque_norm, True)
-    st = jnp.asarray(starts)
+    static = fs._Static(Constant(system), 4.0, fs.ocp.torque_norm, True, cfg)
+    x0, st, go = (jnp.asarray(a) for a in (x0, starts, goals))
     t = time.perf_counter()
-    c_prep = fs._prepare.lower(probs, st, config=cfg).compile()
-    out = c_prep(probs, st)
-    c_shoot = fs._shoot.lower(probs, out[3], config=cfg).compile()
-    root = c_shoot(probs, out[3])
-    c_fin = fs._finalize.lower(probs, root.z, config=cfg).compile()
+    c_prep = fs._prepare.lower(x0, st, go, static=static).compile()
+    out = c_prep(x0, st, go)
+    c_shoot = fs._shoot.lower(x0, go, out[3], static=static).compile()
+    root = c_shoot(x0, go, out[3])
+    c_fin = fs._finalize.lower(x0, go, root.z, static=static).compile()
     compile_s = time.perf_counter() - t
-    jax.block_until_ready(c_fin(probs, root.z))
+    jax.block_until_ready(c_fin(x0, go, root.z))
     t = time.perf_counter()
-    out = c_prep(probs, st)
-    root = c_shoot(probs, out[3])
-    fin = c_fin(probs, root.z)
+    out = c_prep(x0, st, go)
+    root = c_shoot(x0, go, out[3])
+    fin = c_fin(x0, go, root.z)
     jax.block_until_ready(fin)
     run_s = time.perf_counter() - t
     conv = int(np.sum(np.asarray(root.result) == 0))
@@ -71,7 +72,7 @@ def bench(size: int, steps: int, pairs: np.ndarray) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100])
-    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=200)
     args = ap.parse_args()
     pairs = regular_pairs(max(args.sizes))
     rows = []

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ffjax import kinematics as kin
 from ffjax.dynamics import mass_matrix_blocks
+from ffjax.linalg import solve
 from ffjax.system import System
 
 Array = jax.Array
@@ -21,7 +23,7 @@ Array = jax.Array
 def _base_selection(system: System) -> Array:
     """S (6, n_base_twist): the base twist components a system has."""
     idx = kin.PLANAR_TWIST if system.planar else tuple(range(6))
-    return jnp.eye(6)[:, idx]
+    return jnp.asarray(np.eye(6)[:, idx])
 
 
 def momentum_maps(system: System, q: Array) -> tuple[Array, Array]:
@@ -42,7 +44,7 @@ def generalized_jacobian(system: System, q: Array) -> tuple[Array, Array]:
     fr = kin.frames(system, q)
     h2, h3 = momentum_maps(system, q)
     js = kin.satellite_jacobian(fr) @ _base_selection(system)
-    jf = jnp.linalg.solve(h2.T, js.T).T
+    jf = solve(h2.T, js.T).T
     return kin.manipulator_jacobian(system, fr) - jf @ h3, jf
 
 
@@ -54,7 +56,7 @@ def task_jacobian(system: System, q: Array) -> Array:
 def base_twist_from_momentum(system: System, q: Array, theta_dot: Array, f: Array) -> Array:
     """Eq 16: the reduced base twist ``H2^{-1} (f - H3 theta_dot)``."""
     h2, h3 = momentum_maps(system, q)
-    return jnp.linalg.solve(h2, f - h3 @ theta_dot)
+    return solve(h2, f - h3 @ theta_dot)
 
 
 def base_rates(system: System, q: Array, twist: Array) -> Array:
@@ -63,7 +65,7 @@ def base_rates(system: System, q: Array, twist: Array) -> Array:
     if system.planar:
         return twist
     e = kin.euler_zyx_rate_matrix(q[3:6])
-    return jnp.concatenate([twist[0:3], jnp.linalg.solve(e, twist[3:6])])
+    return jnp.concatenate([twist[0:3], solve(e, twist[3:6])])
 
 
 def q_dot_from_joint_rates(system: System, q: Array, theta_dot: Array, f: Array | None = None) -> Array:
@@ -81,5 +83,5 @@ def joint_rates_for_task_velocity(system: System, q: Array, v_ee: Array, f: Arra
     rhs = v_ee - (jf @ f)[: system.n_task]
     j = jstar[: system.n_task]
     if j.shape[0] == j.shape[1]:
-        return jnp.linalg.solve(j, rhs)
-    return j.T @ jnp.linalg.solve(j @ j.T, rhs)
+        return solve(j, rhs)
+    return j.T @ solve(j @ j.T, rhs)

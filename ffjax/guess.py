@@ -16,8 +16,21 @@ import jax
 import jax.numpy as jnp
 
 from ffjax import ocp
+from ffjax.scalarize import fold
 
 Array = jax.Array
+
+
+def _linearization(problem: ocp.Problem, x: Array, u: Array, t) -> tuple[Array, Array]:
+    """``A = dg/dx`` and ``dL/dx`` at one sample."""
+    a = jax.jacfwd(lambda xx: ocp.dynamics(problem, xx, u, t))(x)
+    return a, jax.grad(lambda xx: problem.cost(xx, u, t, problem.system))(x)
+
+
+def _control_and_gain(problem: ocp.Problem, x: Array, lam: Array, t) -> tuple[Array, Array]:
+    """``u*(x, lam)`` and ``du*/dlam`` at one sample."""
+    u_of = lambda ll: ocp.optimal_control(problem, x, ll, t)  # noqa: E731
+    return u_of(lam), jax.jacfwd(u_of)(lam)
 
 
 def linear_adjoint_guess(problem: ocp.Problem, t: Array, x: Array, u: Array) -> Array:
@@ -25,9 +38,8 @@ def linear_adjoint_guess(problem: ocp.Problem, t: Array, x: Array, u: Array) -> 
 
     Samples must be sorted in time; repeated times (a torque jump) are allowed.  The
     backward integration is Heun's method on the sample grid."""
-    sys = problem.system
-    jac_g = jax.vmap(lambda xx, uu, tt: jax.jacfwd(lambda a: ocp.dynamics(problem, a, uu, tt))(xx))(x, u, t)
-    dl_dx = jax.vmap(lambda xx, uu, tt: jax.grad(lambda a: problem.cost(a, uu, tt, sys))(xx))(x, u, t)
+    bare = ocp.lane_free(problem)  # scalarized with the system folded in, when concrete
+    jac_g, dl_dx = jax.vmap(fold(_linearization, bare))(x, u, t)
     # Columns: nu_1..nu_p (homogeneous) and one affine column with forcing -dL/dx.
     psi_x = jax.jacfwd(lambda a: ocp.terminal_function(problem, a))(x[-1])  # (p, nx)
     phi_f = jnp.concatenate([psi_x.T, jnp.zeros((problem.n_state, 1))], axis=1)
@@ -46,10 +58,10 @@ def linear_adjoint_guess(problem: ocp.Problem, t: Array, x: Array, u: Array) -> 
     _, phis = jax.lax.scan(back, phi_f, jnp.arange(t.shape[0] - 2, -1, -1))
     phis = jnp.concatenate([phis[::-1], phi_f[None]], axis=0)  # (K, nx, p + 1)
 
+    control_and_gain = fold(_control_and_gain, bare)
+
     def control_affine(xx, phi, tt):
-        lam_c = phi[:, -1]
-        u_c = ocp.optimal_control(problem, xx, lam_c, tt)
-        g = jax.jacfwd(lambda lam: ocp.optimal_control(problem, xx, lam, tt))(lam_c)
+        u_c, g = control_and_gain(xx, phi[:, -1], tt)
         return g @ phi[:, :-1], u_c
 
     gk, uc = jax.vmap(control_affine)(x, phis, t)  # (K, n, p), (K, n)

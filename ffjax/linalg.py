@@ -56,3 +56,34 @@ def tmv(a: Array, v: Array) -> Array:
 def tmm(a: Array, b: Array) -> Array:
     """``a.T @ b`` for (..., k, m) x (..., k, p)."""
     return jnp.sum(a[..., :, :, None] * b[..., :, None, :], axis=-3)
+
+
+def solve(a: Array, b: Array) -> Array:
+    """Solve ``a x = b`` for a general square ``a`` (m, m); ``b`` (m,) or (m, k).
+
+    Gaussian elimination with partial pivoting, unrolled at trace time: the pivot search
+    is a sequence of compare-and-select swaps, so the whole solve is plain elementwise
+    arithmetic (scalarizable, differentiable by ordinary autodiff)."""
+    m = a.shape[0]
+    vec = b.ndim == 1
+    bb = b[:, None] if vec else b
+    k_rhs = bb.shape[1]
+    rows = [[a[i, j] for j in range(m)] + [bb[i, j] for j in range(k_rhs)] for i in range(m)]
+    width = m + k_rhs
+    for k in range(m):
+        for i in range(k + 1, m):
+            swap = jnp.abs(rows[i][k]) > jnp.abs(rows[k][k])
+            for j in range(k, width):
+                rk, ri = rows[k][j], rows[i][j]
+                rows[k][j], rows[i][j] = jnp.where(swap, ri, rk), jnp.where(swap, rk, ri)
+        for i in range(k + 1, m):
+            f = rows[i][k] / rows[k][k]
+            for j in range(k + 1, width):
+                rows[i][j] = rows[i][j] - f * rows[k][j]
+    x = [[None] * k_rhs for _ in range(m)]
+    for i in reversed(range(m)):
+        for c in range(k_rhs):
+            s = rows[i][m + c] - sum(rows[i][j] * x[j][c] for j in range(i + 1, m))
+            x[i][c] = s / rows[i][i]
+    out = jnp.stack([jnp.stack(r) for r in x])
+    return out[:, 0] if vec else out

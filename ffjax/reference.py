@@ -22,6 +22,7 @@ from ffjax import generalized_jacobian as gj
 from ffjax.dynamics import inverse_dynamics
 from ffjax.integrate import rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
+from ffjax.scalarize import fold
 from ffjax.system import System
 
 Array = jax.Array
@@ -70,6 +71,12 @@ def reference_motion(system: System, q: Array, delta: Array, sdot, sddot) -> tup
     return qd, qdd, u
 
 
+def _path_rates(system: System, q: Array, delta: Array, sdot, sddot) -> tuple[Array, Array]:
+    """``(q_dot, u^T u / 2)``: the right-hand side of the reference and its cost."""
+    qd, _, u = reference_motion(system, q, delta, sdot, sddot)
+    return qd, 0.5 * jnp.dot(u, u)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class StraightLine:
@@ -93,14 +100,14 @@ def straight_line(system: System, q0: Array, start: Array, goal: Array, duration
     ``goal`` in time ``duration``; ``steps`` RK4 steps per phase.  Jittable and vmappable."""
     ramp = default_ramp(system, duration) if ramp is None else jnp.asarray(ramp)
     delta = goal - start
+    rates = fold(_path_rates, system)  # scalarized when the system is concrete
+    motion = fold(reference_motion, system)
 
     def phase(carry, prof):
         ta, tb, c0, c1 = prof
 
         def rhs(t, y):
-            sd = c0 + c1 * (t - ta)
-            _, _, u = reference_motion(system, y[0], delta, sd, c1)
-            return path_tangent(system, y[0], delta) * sd, 0.5 * jnp.dot(u, u)
+            return rates(y[0], delta, c0 + c1 * (t - ta), c1)
 
         qs, costs = rk4(rhs, carry, ta, tb, steps, save=True)
         ts = jnp.linspace(ta, tb, steps + 1)
@@ -108,7 +115,7 @@ def straight_line(system: System, q0: Array, start: Array, goal: Array, duration
 
     (_, cost), (ts, qs, sd, sdd) = jax.lax.scan(phase, (q0, jnp.zeros(())), speed_profile(duration, ramp))
     ts, qs, sd, sdd = (a.reshape((-1,) + a.shape[2:]) for a in (ts, qs, sd, sdd))
-    qds, _, us = jax.vmap(lambda qq, a, b: reference_motion(system, qq, delta, a, b))(qs, sd, sdd)
+    qds, _, us = jax.vmap(lambda qq, a, b: motion(qq, delta, a, b))(qs, sd, sdd)
     cond = jax.vmap(lambda qq: conditioning(system, qq))(qs)
     ratio = cond / cond[0]
     min_ratio = jnp.min(jnp.where(jnp.isfinite(ratio), ratio, -jnp.inf))

@@ -49,7 +49,7 @@ def split_unknowns(problem: ocp.Problem, z: Array) -> tuple[Array, Array]:
 def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool = False):
     """Integrate ``y = [x, lam]`` over ``[0, tf]`` from ``[x0, lam0]`` with RK4."""
     y0 = jnp.concatenate([problem.x0, lam0])
-    return rk4(lambda t, y: ocp.extremal_rhs(problem, t, y), y0, 0.0, problem.duration, steps, save=save)
+    return rk4(ocp.extremal_rhs_function(problem), y0, 0.0, problem.duration, steps, save=save)
 
 
 def shooting_residual(problem: ocp.Problem, z: Array, steps: int) -> Array:
@@ -121,7 +121,10 @@ class LevenbergMarquardt:
     # mode), so the cap bounds the cost of the slowest lane.
     max_iterations: int = 30
     tol: float = 1e-9  # max |residual|
-    initial_damping: float = 1e-6
+    # Relative to diag(J^T J).  The planar2 shooting Jacobian has cond ~2e4, so cond(J^T J)
+    # ~4e8: a damping of 1e-6 already swamps its weak directions (linear convergence at a
+    # rate of 0.85 was measured), hence a near-Newton start and a floor of 1e-14.
+    initial_damping: float = 1e-10
     difference_jacobian: bool = True
 
 
@@ -156,43 +159,58 @@ def _finish(z, r, it, stalled, tol):
 
 
 def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=None) -> RootResult:
-    """Solve ``fun(z) = 0`` (square) by Levenberg-Marquardt.
+    """Solve ``fun(z) = 0`` (square) by damped Newton steps with backtracking.
 
-    Each iteration evaluates the residual and its dense Jacobian at the current point and
-    one trial residual, so the compiled loop holds one Jacobian and one residual graph."""
-    inf = jnp.asarray(jnp.inf, z0.dtype)
+    The step solves ``(J^T J + mu D) d = -J^T r`` (Marquardt scaling ``D = diag(J^T J)``);
+    ``mu`` starts tiny (nearly a Newton step) and falls tenfold after every accepted step,
+    to a floor of 1e-14.  A trial
+    that does not lower ``|r|^2`` halves the step length along the same direction; after
+    four halvings the damping rises a hundredfold (to at least 1e-6) and the direction is
+    recomputed.  (Nielsen's
+    damping-only update measured twice the iterations on planar2: it needs several
+    rejections to raise ``mu`` and many accepted steps to bring it back down.)
 
-    def cond(s):
-        z, r, mu, fac, it, stalled, done = s
-        return ~done & (it < solver.max_iterations) & ~stalled
+    Every iteration evaluates the residual *and* Jacobian at the trial point in one pass
+    (the Jacobian is then ready if the step is accepted), so the compiled loop holds a
+    single copy of the integration: half the compile time of a separate trial residual."""
+    fun_and_jac = (lambda z: value_and_jacobian(fun, z)) if fun_and_jac is None else fun_and_jac
+    n = z0.shape[0]
+    dtype = z0.dtype
+    mu_min = jnp.asarray(1e-14, dtype)
 
-    def body(s):
-        z, _, mu, fac, it, _, _ = s
-        r, j = value_and_jacobian(fun, z) if fun_and_jac is None else fun_and_jac(z)
-        done = ~jnp.all(jnp.isfinite(r)) | (jnp.max(jnp.abs(r)) <= solver.tol)
+    def direction(j, r, mu):
         a = j.T @ j
         g = j.T @ r
         scale = jnp.maximum(jnp.diag(a), 1e-12 * jnp.max(jnp.diag(a)))
-        step = jnp.linalg.solve(a + mu * jnp.diag(scale), -g)
-        r_new = fun(z + step)
-        f, f_new = 0.5 * r @ r, 0.5 * r_new @ r_new
-        predicted = 0.5 * step @ (mu * scale * step - g)
-        rho = (f - f_new) / jnp.maximum(predicted, 1e-300)
-        accept = ~done & jnp.isfinite(f_new) & (f_new < f)
-        mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        z = jnp.where(accept, z + step, z)
-        r_out = jnp.where(accept, r_new, r)
-        mu = jnp.where(accept, mu_acc, mu * fac)
-        fac = jnp.where(accept, 2.0, fac * 2.0)
-        stalled = ~done & (mu > 1e16)
-        # An accepted step that meets the tolerance ends the loop without another Jacobian.
-        done = done | (accept & (jnp.max(jnp.abs(r_new)) <= solver.tol))
-        return z, r_out, mu, fac, it + jnp.where(done & ~accept, 0, 1), stalled, done
+        return jnp.linalg.solve(a + mu * jnp.diag(scale), -g)
 
-    init = (z0, jnp.full((z0.shape[0],), inf), jnp.asarray(solver.initial_damping, z0.dtype),
-            jnp.asarray(2.0, z0.dtype), jnp.asarray(0), jnp.asarray(False), jnp.asarray(False))
-    z, r, _, _, it, stalled, _ = jax.lax.while_loop(cond, body, init)
-    return _finish(z, r, it, stalled, solver.tol)
+    def cond(s):
+        return ~s["done"] & (s["it"] < solver.max_iterations) & ~s["stalled"]
+
+    def body(s):
+        r_t, j_t = fun_and_jac(s["z"] + s["alpha"] * s["step"])
+        f, f_t = s["r"] @ s["r"], r_t @ r_t
+        first = s["it"] == 0
+        accept = first | (jnp.isfinite(f_t) & (f_t < (1.0 - 1e-4 * s["alpha"]) * f))
+        z = jnp.where(accept, s["z"] + s["alpha"] * s["step"], s["z"])
+        r = jnp.where(accept, r_t, s["r"])
+        j = jnp.where(accept, j_t, s["j"])
+        res = jnp.max(jnp.abs(r))
+        done = (res <= solver.tol) | ~jnp.all(jnp.isfinite(r))
+        give_up_line = ~accept & (s["alpha"] < 0.1)
+        mu = jnp.where(accept, jnp.maximum(0.1 * s["mu"], mu_min), jnp.where(give_up_line, jnp.maximum(100.0 * s["mu"], 1e-6), s["mu"]))
+        new_dir = accept | give_up_line
+        step = jnp.where(new_dir, direction(j, r, mu), s["step"])
+        alpha = jnp.where(new_dir, 1.0, 0.5 * s["alpha"])
+        return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, it=s["it"] + 1,
+                    stalled=~done & (mu > 1e16), done=done)
+
+    init = dict(z=z0, r=jnp.full((n,), jnp.inf, dtype), j=jnp.zeros((n, n), dtype), step=jnp.zeros((n,), dtype),
+                alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
+                done=jnp.asarray(False))
+    s = jax.lax.while_loop(cond, body, init)
+    # ``it`` counts residual-and-Jacobian evaluations; the first is at the guess.
+    return _finish(s["z"], s["r"], s["it"] - 1, s["stalled"], solver.tol)
 
 
 def newton_krylov(fun, z0: Array, solver: NewtonKrylov) -> RootResult:

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffjax import ocp, openloop, shooting
+from ffjax.constant import Constant
 from ffjax.guess import linear_adjoint_guess
 from ffjax.ik import initial_state, inverse_kinematics
 from ffjax.integrate import rk4
@@ -128,6 +129,23 @@ def make_problem(system: System, x0, goal, duration, cost=ocp.torque_norm, cost_
 
 
 # --- the jitted, vmapped stages --------------------------------------------------------
+#
+# Every stage takes the per-pair arrays (initial state, start, goal: leading batch axis)
+# and a static ``_Static`` record: the system as a compile-time constant (its parameters
+# are folded into the scalarized hot loop, see ocp.extremal_rhs_function), the cost, the
+# time of motion and the solver options.  Chunks of one study share one compilation.
+
+
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    system: Constant
+    duration: float
+    cost: object
+    cost_is_quadratic: bool
+    config: SingleShooting
+
+    def problem(self, x0, goal) -> ocp.Problem:
+        return make_problem(self.system.value, x0, goal, self.duration, self.cost, self.cost_is_quadratic)
 
 
 def _over_batch(one, *args):
@@ -139,11 +157,13 @@ def _over_batch(one, *args):
     return jax.vmap(one)(*args)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _prepare(problems: ocp.Problem, starts: Array, config: SingleShooting):
-    """Straight line and linear-adjoint guess for a batch of problems."""
+@functools.partial(jax.jit, static_argnames=("static",))
+def _prepare(x0: Array, starts: Array, goals: Array, static: _Static):
+    """Straight line and linear-adjoint guess for a batch of pairs."""
+    config = static.config
 
-    def one(p, start):
+    def one(x, start, goal):
+        p = static.problem(x, goal)
         nq = p.system.n_q
         ref = straight_line(p.system, p.x0[:nq], start, p.goal, p.duration, steps=config.reference_steps)
         z0 = linear_adjoint_guess(p, ref.t, jnp.concatenate([ref.q, ref.qd], axis=1), ref.u)
@@ -152,33 +172,37 @@ def _prepare(problems: ocp.Problem, starts: Array, config: SingleShooting):
         z0 = jnp.where(jnp.all(jnp.isfinite(z0)) & ~ref.singular, z0, jnp.nan)
         return ref.cost, ref.peak_torque, ref.singular, z0
 
-    return _over_batch(one, problems, starts)
+    return _over_batch(one, x0, starts, goals)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _shoot(problems: ocp.Problem, z0: Array, config: SingleShooting) -> shooting.RootResult:
-    return _over_batch(lambda p, z: shooting.solve_shooting(p, z, config.steps, config.root), problems, z0)
+@functools.partial(jax.jit, static_argnames=("static",))
+def _shoot(x0: Array, goals: Array, z0: Array, static: _Static) -> shooting.RootResult:
+    config = static.config
+    return _over_batch(lambda x, g, z: shooting.solve_shooting(static.problem(x, g), z, config.steps, config.root), x0, goals, z0)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _finalize(problems: ocp.Problem, z: Array, config: SingleShooting):
+@functools.partial(jax.jit, static_argnames=("static",))
+def _finalize(x0: Array, goals: Array, z: Array, static: _Static):
     """Trajectory, cost (integrated with the extremal, RK4) and the open-loop replay."""
+    config = static.config
 
-    def one(p, zz):
+    def one(x_init, goal, zz):
+        p = static.problem(x_init, goal)
         sys, nx = p.system, p.n_state
         lam0 = zz[:nx]
+        rhs_extremal = ocp.extremal_rhs_function(p)
 
         def rhs(t, y):
             yy = y[:-1]
             u = ocp.optimal_control(p, yy[:nx], yy[nx:], t)
-            return jnp.concatenate([ocp.extremal_rhs(p, t, yy), p.cost(yy[:nx], u, t, sys)[None]])
+            return jnp.concatenate([rhs_extremal(t, yy), p.cost(yy[:nx], u, t, sys)[None]])
 
         ys = rk4(rhs, jnp.concatenate([p.x0, lam0, jnp.zeros(1)]), 0.0, p.duration, config.steps, save=True)
         t = jnp.linspace(0.0, p.duration, config.steps + 1)
         x, lam = ys[:, :nx], ys[:, nx:-1]
 
         def control_and_rate(xx, ll, tt):
-            ydot = ocp.extremal_rhs(p, tt, jnp.concatenate([xx, ll]))
+            ydot = rhs_extremal(tt, jnp.concatenate([xx, ll]))
             return jax.jvp(lambda a, b, c: ocp.optimal_control(p, a, b, c), (xx, ll, tt), (ydot[:nx], ydot[nx:], jnp.ones_like(tt)))
 
         u, udot = jax.vmap(control_and_rate)(x, lam, t)
@@ -193,7 +217,7 @@ def _finalize(problems: ocp.Problem, z: Array, config: SingleShooting):
         )
         return ys[-1, -1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
 
-    return _over_batch(one, problems, z)
+    return _over_batch(one, x0, goals, z)
 
 
 # --- the entry point -------------------------------------------------------------------
@@ -234,14 +258,11 @@ def solve(system: System, start, goal, duration=4.0, *, solver: SingleShooting =
     return jax.tree.map(lambda a: a[0], sol) if single else sol
 
 
-def _problems(system, x0, goals, duration, cost, quad):
-    return jax.vmap(lambda x, g: make_problem(system, x, g, duration, cost, quad))(jnp.asarray(x0), jnp.asarray(goals))
-
-
 def _solve_batch(system, x0, starts, goals, duration, config, cost, quad) -> Solution:
-    probs = _problems(system, x0, goals, duration, cost, quad)
-    cost_s, peak_s, singular, z0 = _prepare(probs, jnp.asarray(starts), config)
-    root = _shoot(probs, z0, config)
+    static = _Static(Constant(system), float(duration), cost, quad, config)
+    x0, starts, goals = (jnp.asarray(a) for a in (x0, starts, goals))
+    cost_s, peak_s, singular, z0 = _prepare(x0, starts, goals, static)
+    root = _shoot(x0, goals, z0, static)
     z = np.array(root.z)
     residual = np.array(root.residual)
     result = np.array(root.result)
@@ -251,13 +272,13 @@ def _solve_batch(system, x0, starts, goals, duration, config, cost, quad) -> Sol
     path = np.where(ok, 0, -1)
     if config.robust and not np.all(ok):
         lanes = np.flatnonzero(~ok)
-        zc, rc, resc, itc, okc = _continuation(system, x0, starts, goals, duration, config, cost, quad, lanes)
+        zc, rc, resc, itc, okc = _continuation(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), lanes)
         z[lanes] = np.where(okc[:, None], zc, z[lanes])
         residual[lanes] = np.where(okc, rc, residual[lanes])
         result[lanes] = np.where(okc, resc, result[lanes])
         iters[lanes] = iters[lanes] + itc
         path[lanes] = np.where(okc, 1, -1)
-    cost_o, peak_o, pos_err, vel_err, traj = _finalize(probs, jnp.asarray(z), config)
+    cost_o, peak_o, pos_err, vel_err, traj = _finalize(x0, goals, jnp.asarray(z), static)
     conv = (result == shooting.RESULTS.successful) & (residual <= config.root.tol) \
         & (np.asarray(pos_err) <= config.check_tol) & (np.asarray(vel_err) <= config.check_tol)
     return Solution(
@@ -273,7 +294,7 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, np.repeat(a[:1], n - a.shape[0], axis=0)], axis=0) if a.shape[0] < n else a
 
 
-def _continuation(system, x0, starts, goals, duration, config, cost, quad, lanes):
+def _continuation(static: _Static, x0, starts, goals, lanes):
     """Continuation in the goal for the given lanes, padded to the batch size (no recompile)."""
     b = x0.shape[0]
     k = lanes.shape[0]
@@ -283,8 +304,7 @@ def _continuation(system, x0, starts, goals, duration, config, cost, quad, lanes
     regular = np.zeros(b, bool)
     for _ in range(4):  # nearer goals until the straight line is regular
         sub = sl + alpha0[:, None] * (gl - sl)
-        probs = _problems(system, x0l, sub, duration, cost, quad)
-        _, _, sing, z_try = _prepare(probs, jnp.asarray(sl), config)
+        _, _, sing, z_try = _prepare(jnp.asarray(x0l), jnp.asarray(sl), jnp.asarray(sub), static)
         sing = np.asarray(sing)
         z = np.asarray(z_try) if z is None else np.where((~regular)[:, None], np.asarray(z_try), z)
         regular = regular | ~sing
@@ -294,10 +314,10 @@ def _continuation(system, x0, starts, goals, duration, config, cost, quad, lanes
     total_it = np.zeros(b, np.int64)
     ok = regular.copy()
     root = None
+    config = static.config
     for stage in range(config.continuation_steps + 1):
         alpha = alpha0 + (1.0 - alpha0) * stage / config.continuation_steps
-        probs = _problems(system, x0l, sl + alpha[:, None] * (gl - sl), duration, cost, quad)
-        root = _shoot(probs, jnp.asarray(z), config)
+        root = _shoot(jnp.asarray(x0l), jnp.asarray(sl + alpha[:, None] * (gl - sl)), jnp.asarray(z), static)
         total_it += np.asarray(root.iterations)
         good = np.asarray(root.result) == shooting.RESULTS.successful
         ok = ok & good
