@@ -1,4 +1,4 @@
-"""Command line: ``ffjax reference | solve | study | plot`` (spec §5).  Enables float64."""
+"""Command line: ``ffjax reference | solve | study | plot | check-mjx | export-mjcf`` (spec §5).  Enables float64."""
 
 from __future__ import annotations
 
@@ -70,6 +70,24 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_check_mjx(args) -> int:
+    from ffjax.mjx_check import check_mjx
+    from ffjax.system import preset
+
+    out = check_mjx(preset(args.system), args.start, args.goal, args.time, knots=args.knots, substeps=args.substeps,
+                    optimal=args.optimal, convergence_study=args.convergence)
+    _print_json(out) if args.json else print(_human(out))
+    return 0
+
+
+def cmd_export_mjcf(args) -> int:
+    from ffjax.mjcf import to_mjcf
+    from ffjax.system import preset
+
+    sys.stdout.write(to_mjcf(preset(args.system), timestep=args.timestep, actuator=args.actuator))
+    return 0
+
+
 def _human(d: dict) -> str:
     return "\n".join(f"{k:>24s}: {v}" for k, v in d.items())
 
@@ -107,6 +125,25 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--steps", type=int, default=200)
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("check-mjx", help="replay the paper case in MuJoCo MJX and in ffjax, compare")
+    p.add_argument("--system", required=True, help="preset name: planar2 or lemur4")
+    p.add_argument("--start", type=float, nargs="+", default=None, help="end-effector start (default: paper case)")
+    p.add_argument("--goal", type=float, nargs="+", default=None, help="end-effector goal (default: paper case)")
+    p.add_argument("--time", type=float, default=None, help="time of motion T (s; default: paper case)")
+    p.add_argument("--knots", type=int, default=80, help="uniform torque knots (piecewise linear torque)")
+    p.add_argument("--substeps", type=int, default=50, help="RK4 steps per knot interval")
+    p.add_argument("--optimal", action="store_true", help="also replay the optimal trajectory (runs the solver)")
+    p.add_argument("--convergence", action="store_true", help="add the error-vs-timestep table")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_check_mjx)
+
+    p = sub.add_parser("export-mjcf", help="print the MJCF model of a preset")
+    p.add_argument("--system", required=True, help="preset name: planar2 or lemur4")
+    p.add_argument("--timestep", type=float, default=1e-3)
+    p.add_argument("--actuator", choices=["motor", "rate"], default="motor",
+                   help="motor: ctrl is the joint torque; rate: ctrl is its rate, the torque is act")
+    p.set_defaults(func=cmd_export_mjcf)
 
     args = parser.parse_args(argv)
     _enable_x64()
