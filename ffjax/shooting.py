@@ -107,7 +107,13 @@ def value_and_jacobian(fun, z: Array) -> tuple[Array, Array]:
 
 @dataclasses.dataclass(frozen=True)
 class LevenbergMarquardt:
-    """Dense Levenberg-Marquardt with Marquardt scaling and Nielsen's damping update.
+    """Dense Levenberg-Marquardt with Marquardt scaling.
+
+    ``line_search`` (the fast path): near-Newton steps with backtracking, damping raised
+    only when backtracking fails.  Without it (the robust mode): Nielsen's damping update
+    from ``initial_damping = 1e-6``, slower near the solution but better at finding it
+    from a poor guess (on the hard planar2 pairs of the 30-pair study it converged where
+    the fast path did not).
 
     ``difference_jacobian``: forward differences of the flow instead of forward-mode
     autodiff for the Jacobian.  The residual (hence every reported number and the
@@ -126,6 +132,7 @@ class LevenbergMarquardt:
     # rate of 0.85 was measured), hence a near-Newton start and a floor of 1e-14.
     initial_damping: float = 1e-10
     difference_jacobian: bool = True
+    line_search: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,22 +198,35 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
         r_t, j_t = fun_and_jac(s["z"] + s["alpha"] * s["step"])
         f, f_t = s["r"] @ s["r"], r_t @ r_t
         first = s["it"] == 0
-        accept = first | (jnp.isfinite(f_t) & (f_t < (1.0 - 1e-4 * s["alpha"]) * f))
+        sufficient = (1.0 - 1e-4 * s["alpha"]) if solver.line_search else 1.0
+        accept = first | (jnp.isfinite(f_t) & (f_t < sufficient * f))
         z = jnp.where(accept, s["z"] + s["alpha"] * s["step"], s["z"])
         r = jnp.where(accept, r_t, s["r"])
         j = jnp.where(accept, j_t, s["j"])
         res = jnp.max(jnp.abs(r))
         done = (res <= solver.tol) | ~jnp.all(jnp.isfinite(r))
-        give_up_line = ~accept & (s["alpha"] < 0.1)
-        mu = jnp.where(accept, jnp.maximum(0.1 * s["mu"], mu_min), jnp.where(give_up_line, jnp.maximum(100.0 * s["mu"], 1e-6), s["mu"]))
-        new_dir = accept | give_up_line
+        if solver.line_search:
+            give_up_line = ~accept & (s["alpha"] < 0.1)
+            mu = jnp.where(accept, jnp.maximum(0.1 * s["mu"], mu_min),
+                           jnp.where(give_up_line, jnp.maximum(100.0 * s["mu"], 1e-6), s["mu"]))
+            fac = s["fac"]
+            new_dir = accept | give_up_line
+            alpha = jnp.where(new_dir, 1.0, 0.5 * s["alpha"])
+        else:  # Nielsen: rho = actual / predicted decrease of |r|^2
+            rho = (f - f_t) / jnp.maximum(s["predicted"], 1e-300)
+            mu = jnp.where(first, s["mu"], jnp.where(accept, s["mu"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
+                                                     s["mu"] * s["fac"]))
+            fac = jnp.where(accept, 2.0, 2.0 * s["fac"])
+            new_dir = jnp.asarray(True)
+            alpha = jnp.ones_like(s["alpha"])
         step = jnp.where(new_dir, direction(j, r, mu), s["step"])
-        alpha = jnp.where(new_dir, 1.0, 0.5 * s["alpha"])
-        return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, it=s["it"] + 1,
+        predicted = -(2.0 * (j.T @ r) @ step + jnp.sum((j @ step) ** 2))
+        return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=s["it"] + 1,
                     stalled=~done & (mu > 1e16), done=done)
 
     init = dict(z=z0, r=jnp.full((n,), jnp.inf, dtype), j=jnp.zeros((n, n), dtype), step=jnp.zeros((n,), dtype),
-                alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
+                alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), fac=jnp.asarray(2.0, dtype),
+                predicted=jnp.zeros((), dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
                 done=jnp.asarray(False))
     s = jax.lax.while_loop(cond, body, init)
     # ``it`` counts residual-and-Jacobian evaluations; the first is at the guess.

@@ -55,6 +55,8 @@ class SingleShooting:
     check_tol: float = 1e-6  # m and m/s
     robust: bool = True  # continuation for singular or failed lanes
     continuation_steps: int = 3
+    # The root finder of the continuation stages (the robust mode): Nielsen damping.
+    robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
 
 
 @jax.tree_util.register_dataclass
@@ -315,9 +317,10 @@ def _continuation(static: _Static, x0, starts, goals, lanes):
     ok = regular.copy()
     root = None
     config = static.config
+    robust = dataclasses.replace(static, config=dataclasses.replace(config, root=config.robust_root))
     for stage in range(config.continuation_steps + 1):
         alpha = alpha0 + (1.0 - alpha0) * stage / config.continuation_steps
-        root = _shoot(jnp.asarray(x0l), jnp.asarray(sl + alpha[:, None] * (gl - sl)), jnp.asarray(z), static)
+        root = _shoot(jnp.asarray(x0l), jnp.asarray(sl + alpha[:, None] * (gl - sl)), jnp.asarray(z), robust)
         total_it += np.asarray(root.iterations)
         good = np.asarray(root.result) == shooting.RESULTS.successful
         ok = ok & good

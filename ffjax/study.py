@@ -133,6 +133,9 @@ def summarize(rows: list[dict], system_name: str, wall_s: float, compile_s: floa
         min_reduction=float(red.min()) if red.size else None,
         max_reduction=float(red.max()) if red.size else None,
         median_reduction=float(np.median(red)) if red.size else None,
+        # Converged extremals costlier than the straight line: local, not global, minima
+        # (kept in the statistics; a multi-start would look for a better one).
+        n_worse_than_straight=int(np.sum(red < 0)),
         n_robust_path=sum(r["path"] == "continuation" for r in rows),
         wall_s=wall_s, pairs_per_s=len(rows) / wall_s if wall_s > 0 else None, compile_s=compile_s,
         devices=[str(d) for d in jax.local_devices()],

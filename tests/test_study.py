@@ -1,0 +1,97 @@
+"""`ffjax study` end to end in subprocesses: an interrupted study resumes to the same
+files, a run sharded over two (forced) CPU devices equals the single-device run, and an
+unreachable pair is reported while the others are solved.  Three easy planar2 pairs,
+the fast path only (``--no-robust``), 100 RK4 steps: the subprocesses share the
+persistent compile cache, so only the first run of each device count compiles."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+PAIRS = [(0.5, 0.3, 0.8, 0.6), (3.0, 0.3, 0.8, 0.6), (0.9, 0.25, 0.75, 0.45), (0.45, 0.7, 0.6, 0.55)]
+
+
+def _env(devices: int = 1) -> dict:
+    env = dict(os.environ)
+    env["JAX_COMPILATION_CACHE_DIR"] = os.path.abspath(os.path.join(ROOT, ".jax_cache"))
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
+    env["JAX_PLATFORMS"] = "cpu"
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def _cmd(pairs, out, *extra):
+    return [sys.executable, "-m", "ffjax.cli", "study", "--system", "planar2", "--pairs", str(pairs), "--time", "4",
+            "--out", str(out), "--chunk", "2", "--steps", "100", "--no-robust", "--quiet", *extra]
+
+
+def _rows(out):
+    with open(os.path.join(out, "results.csv"), newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def pairs_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pairs") / "pairs.csv"
+    path.write_text("start_x,start_y,goal_x,goal_y\n" + "".join(",".join(map(str, p)) + "\n" for p in PAIRS))
+    return path
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(pairs_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full") / "study"
+    run = subprocess.run(_cmd(pairs_file, out), env=_env(), capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr
+    return out
+
+
+def test_unreachable_pair_reported_and_the_rest_solved(uninterrupted):
+    rows = _rows(uninterrupted)
+    assert [r["index"] for r in rows] == ["0", "1", "2", "3"]
+    assert rows[1]["reference"] == "unreachable" and rows[1]["converged"] == "false" and rows[1]["cost_optimal"] == ""
+    for r in (rows[0], rows[2], rows[3]):
+        assert r["converged"] == "true", r
+        assert float(r["residual"]) <= 1e-9
+        assert 0.0 < float(r["reduction"]) < 1.0
+
+
+def test_killed_study_resumes_to_identical_files(pairs_file, uninterrupted, tmp_path):
+    out = tmp_path / "study"
+    proc = subprocess.Popen(_cmd(pairs_file, out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    res = out / "results.csv"
+    deadline = time.time() + 900
+    while time.time() < deadline and proc.poll() is None:
+        if res.exists() and len(res.read_text().splitlines()) >= 3:  # header + the first chunk of 2
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_before = len(res.read_text().splitlines()) - 1
+    assert 2 <= n_before < len(PAIRS), "the study finished before it could be interrupted"
+    again = subprocess.run(_cmd(pairs_file, out), env=_env(), capture_output=True, text=True, timeout=900)
+    assert again.returncode == 2 and "--resume" in again.stderr  # never a silent overwrite
+    resumed = subprocess.run(_cmd(pairs_file, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr
+    assert res.read_text() == (uninterrupted / "results.csv").read_text()
+
+
+def test_two_cpu_devices_give_the_single_device_results(pairs_file, uninterrupted, tmp_path):
+    out = tmp_path / "study"
+    run = subprocess.run(_cmd(pairs_file, out), env=_env(devices=2), capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr
+    import json
+
+    assert len(json.loads((out / "summary.json").read_text())["devices"]) == 2
+    a, b = _rows(out), _rows(uninterrupted)
+    for ra, rb in zip(a, b):
+        assert ra["converged"] == rb["converged"] and ra["iterations"] == rb["iterations"]
+        for key in ("cost_straight", "cost_optimal", "reduction"):
+            if rb[key]:
+                assert float(ra[key]) == pytest.approx(float(rb[key]), rel=1e-10)
