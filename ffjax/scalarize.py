@@ -37,6 +37,8 @@ from jax import lax
 
 from jax.extend.core import Literal, jaxpr_as_fun
 
+from ffjax.constant import Constant
+
 _Tracer = jax.core.Tracer
 
 
@@ -499,8 +501,6 @@ def fold(fun: Callable, value) -> Callable:
     ``fun`` and the value of ``value`` (so ``fun`` should be a module-level function)."""
     if any(isinstance(leaf, _Tracer) for leaf in jax.tree.leaves(value)):
         return functools.partial(fun, value)
-    from ffjax.constant import Constant
-
     return _folded(fun, Constant(value))
 
 

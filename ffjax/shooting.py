@@ -123,8 +123,8 @@ class LevenbergMarquardt:
     derivative of the dynamics) is a graph several times larger."""
 
     # A vmapped while_loop runs every lane until the slowest stops.  From the straight-line
-    # guess planar2 pairs took 8 to about 30 iterations (some more: those go to the robust
-    # mode), so the cap bounds the cost of the slowest lane.
+    # guess regular planar2 pairs take 2-7 iterations (a few many more: those go to the
+    # robust mode), so the cap bounds the cost of the slowest lane.
     max_iterations: int = 30
     tol: float = 1e-9  # max |residual|
     # Relative to diag(J^T J).  The planar2 shooting Jacobian has cond ~2e4, so cond(J^T J)

@@ -13,7 +13,8 @@ Robust mode (host side, only for the lanes that need it): a pair whose straight 
 dynamically singular, or whose single shooting did not converge, is solved by continuation
 in the goal: first to a nearer goal on the same line (half way, then a quarter, until its
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
-warm-started from the previous solution.  The path that converged is recorded.
+warm-started from the previous solution, with the more cautious Nielsen damping
+(``robust_root``).  The path that converged is recorded.
 
 ``converged`` (spec §2) means: every boundary and transversality condition within ``tol``
 and the open-loop replay within ``check_tol`` of the goal position and velocity.
