@@ -123,7 +123,8 @@ def extremal_rhs_function(problem: Problem) -> Callable:
 
     When the system parameters are concrete (one system for the whole batch) this is the
     scalarized right-hand side with the parameters folded in (:mod:`ffjax.scalarize`;
-    planar2, 2-core CPU, batch 256: 4.2 us instead of 28 us per pair and evaluation).
+    planar2, 2-core CPU, batch 256: 1.96 us instead of 34 us per pair and evaluation,
+    ``benchmarks/rhs_bench.py``).
     Otherwise the plain one."""
     return fold(extremal_rhs, lane_free(problem))
 
