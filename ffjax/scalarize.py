@@ -94,7 +94,7 @@ def _mul(a, b):
 def _div(a, b):
     if _is_const(b):
         if _is_const(a):
-            return a / b if not (isinstance(a, int) and isinstance(b, int)) else a // b
+            return int(a / b) if isinstance(a, int) and isinstance(b, int) else a / b  # lax.div truncates
         if b == 1:
             return a
     elif _is_const(a) and a == 0:
@@ -129,7 +129,7 @@ def _compare(op, lax_fun):
     def f(a, b):
         if _is_const(a) and _is_const(b):
             return bool(op(a, b))
-        return lax_fun(jnp.asarray(a), jnp.asarray(b)) if not (_is_const(a) or _is_const(b)) else lax_fun(*_promote(a, b))
+        return lax_fun(*_promote(a, b))
 
     return f
 
