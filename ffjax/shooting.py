@@ -123,8 +123,8 @@ class LevenbergMarquardt:
     derivative of the dynamics) is a graph several times larger."""
 
     # A vmapped while_loop runs every lane until the slowest stops.  From the straight-line
-    # guess regular planar2 pairs take 2-7 iterations (a few many more: those go to the
-    # robust mode), so the cap bounds the cost of the slowest lane.
+    # guess the fast-path pairs of the planar2 30-pair study took 2-22 iterations (median
+    # 5; harder ones go to the robust mode), so the cap bounds the slowest lane's cost.
     max_iterations: int = 30
     tol: float = 1e-9  # max |residual|
     # Relative to diag(J^T J).  The planar2 shooting Jacobian has cond ~2e4, so cond(J^T J)
