@@ -166,16 +166,15 @@ def _finish(z, r, it, stalled, tol):
 
 
 def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=None) -> RootResult:
-    """Solve ``fun(z) = 0`` (square) by damped Newton steps with backtracking.
+    """Solve ``fun(z) = 0`` (square) by Levenberg-Marquardt steps
+    ``(J^T J + mu D) d = -J^T r`` with Marquardt scaling ``D = diag(J^T J)``.
 
-    The step solves ``(J^T J + mu D) d = -J^T r`` (Marquardt scaling ``D = diag(J^T J)``);
-    ``mu`` starts tiny (nearly a Newton step) and falls tenfold after every accepted step,
-    to a floor of 1e-14.  A trial
-    that does not lower ``|r|^2`` halves the step length along the same direction; after
-    four halvings the damping rises a hundredfold (to at least 1e-6) and the direction is
-    recomputed.  (Nielsen's
-    damping-only update measured twice the iterations on planar2: it needs several
-    rejections to raise ``mu`` and many accepted steps to bring it back down.)
+    ``solver.line_search`` (fast path): ``mu`` starts tiny (nearly a Newton step) and falls
+    tenfold after every accepted step, to a floor of 1e-14; a trial that does not lower
+    ``|r|^2`` enough halves the step along the same direction, and after four halvings
+    ``mu`` rises a hundredfold (to at least 1e-6) and the direction is recomputed.
+    Otherwise (robust mode): Nielsen's update of ``mu`` from the ratio of actual to
+    predicted decrease, a new direction after every trial.
 
     Every iteration evaluates the residual *and* Jacobian at the trial point in one pass
     (the Jacobian is then ready if the step is accepted), so the compiled loop holds a
