@@ -1,0 +1,244 @@
+"""ffjax against scipy.integrate.solve_bvp and CasADi + IPOPT on the same planar2 pairs (CPU).
+
+    PYTHONPATH=. .venv/bin/python benchmarks/compare_bench.py [--sizes 1 10 100] [--competitor-pairs 30]
+
+Pairs: the first random planar2 pairs (``ffjax.study.random_pairs``, seed 0, 1, ...) whose
+straight line is regular (``benchmarks/solve_bench.py: regular_pairs``): every method starts
+from the straight line, so pairs without one are left out here (about 1 in 6; ffjax
+solves them by continuation, see the README study table).  Each method runs in its own
+subprocess (peak RSS per method from ``getrusage``):
+
+* ``ffjax``: ``benchmarks/ffjax_staged.py`` (the stages of ``ffjax.solve``, robust mode
+  off, 200 RK4 steps), per batch size: first call (compile + run), then two timed runs.
+* ``scipy``: ``benchmarks/scipy_bvp.py`` (solve_bvp, tol 1e-6, on ffjax's jitted necessary
+  conditions), one pair at a time.
+* ``casadi``: ``benchmarks/casadi_collocation.py`` (Hermite-Simpson, 100 intervals, IPOPT,
+  tol 1e-10), one pair at a time; straight line (ffjax, jitted) as the guess.
+
+Every per-pair time includes the method's straight-line reference and guess.  The
+competitors solve pairs one after another, so their pairs/s does not depend on the number
+of pairs; it is measured on ``--competitor-pairs`` pairs.  Writes
+``benchmarks/results/compare_cpu.json`` and ``benchmarks/results/compare.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+RESULTS = os.path.join(HERE, "results")
+
+
+def _rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def work_ffjax(pairs, batch, steps, repeats):
+    from ffjax_staged import timed_solve
+
+    from ffjax import solution as fs
+    from ffjax.system import planar2
+
+    cfg = fs.SingleShooting(steps=steps, robust=False)
+    sub = pairs[:batch]
+    runs = []
+    for _ in range(1 + repeats):
+        out, tm = timed_solve(planar2(), sub[:, :2], sub[:, 2:], 4.0, cfg)
+        runs.append(tm)
+    run_s = [r["total"] for r in runs[1:]]
+    return dict(method="ffjax", batch=batch, steps=steps, first_call_s=runs[0]["total"],
+                compile_s=runs[0]["total"] - min(run_s), run_s=run_s, stages_first=runs[0], stages_run=runs[-1],
+                per_pair_s=min(run_s) / batch, pairs_per_s=batch / min(run_s),
+                converged=int(out["converged"].sum()), max_shoot_iterations=int(out["shoot_iterations"].max()),
+                median_shoot_iterations=float(np.median(out["shoot_iterations"])),
+                cost_optimal=out["cost_optimal"].tolist(), cost_straight=out["cost_straight"].tolist())
+
+
+def work_scipy(pairs, n):
+    from scipy_bvp import BvpCallbacks, solve_pair
+
+    from ffjax.ik import initial_state
+    from ffjax.system import planar2
+
+    system = planar2()
+    t0 = time.perf_counter()
+    cb = BvpCallbacks(system, 4.0)
+    compile_s = cb.compile()
+    setup_s = time.perf_counter() - t0
+    recs = []
+    t0 = time.perf_counter()
+    for p in pairs[:n]:
+        recs.append(solve_pair(cb, initial_state(system, p[:2]), p[:2], p[2:]))
+    total = time.perf_counter() - t0
+    return dict(method="scipy_solve_bvp", n=n, setup_s=setup_s, compile_s=compile_s, total_s=total, per_pair_s=total / n,
+                pairs_per_s=n / total, converged=sum(r["success"] for r in recs),
+                cost_optimal=[r["cost"] if r["success"] else None for r in recs],
+                per_pair=[{k: v for k, v in r.items()} for r in recs])
+
+
+def work_casadi(pairs, n, intervals):
+    import jax.numpy as jnp
+    from casadi_collocation import CasadiModel, Collocation, check_dynamics
+
+    from ffjax.ik import initial_state
+    from ffjax.reference import _reference_jit
+    from ffjax.system import planar2
+
+    system = planar2()
+    t0 = time.perf_counter()
+    model = CasadiModel(system)
+    col = Collocation(model, 4.0, intervals)
+    p = pairs[0]
+    x0 = initial_state(system, p[:2])
+    jax.block_until_ready(_reference_jit(system, jnp.asarray(x0[:3 + 2]), jnp.asarray(p[:2]), jnp.asarray(p[2:]), jnp.asarray(4.0)))
+    setup_s = time.perf_counter() - t0
+    check = check_dynamics(system, model)
+    recs = []
+    t0 = time.perf_counter()
+    for p in pairs[:n]:
+        t1 = time.perf_counter()
+        x0 = initial_state(system, p[:2])
+        ref = _reference_jit(system, jnp.asarray(x0[:5]), jnp.asarray(p[:2]), jnp.asarray(p[2:]), jnp.asarray(4.0))
+        w0 = col.guess(*(np.asarray(a) for a in (ref.t, ref.q, ref.qd, ref.u)))
+        t_guess = time.perf_counter() - t1
+        r = col.solve(x0, p[2:], w0)
+        r.pop("w")
+        r.update(guess_s=t_guess, wall_s=time.perf_counter() - t1)
+        recs.append(r)
+    total = time.perf_counter() - t0
+    return dict(method="casadi_ipopt_hermite_simpson", intervals=intervals, n_var=col.n_var, n_con=col.n_con, n=n,
+                setup_s=setup_s, build_s=col.build_s, total_s=total, per_pair_s=total / n, pairs_per_s=n / total,
+                converged=sum(r["success"] for r in recs), dynamics_check=check,
+                cost_optimal=[r["cost"] if r["success"] else None for r in recs], per_pair=recs)
+
+
+def worker(args):
+    pairs = np.load(args.pairs)
+    if args.method == "ffjax":
+        r = work_ffjax(pairs, args.batch, args.steps, args.repeats)
+    elif args.method == "scipy":
+        r = work_scipy(pairs, args.n)
+    else:
+        r = work_casadi(pairs, args.n, args.intervals)
+    r["peak_rss_gib"] = _rss_gib()
+    with open(args.out, "w") as fh:
+        json.dump(r, fh, indent=2, default=float)
+
+
+def run_worker(extra, tag, tmp):
+    out = os.path.join(tmp, f"{tag}.json")
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--out", out] + extra
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=os.path.dirname(HERE)))
+    with open(out) as fh:
+        r = json.load(fh)
+    print(json.dumps({k: v for k, v in r.items() if k not in ("cost_optimal", "cost_straight", "per_pair")}), flush=True)
+    return r
+
+
+def rel(a, b):
+    return None if (a is None or b is None or not np.isfinite(a) or not np.isfinite(b)) else abs(a - b) / abs(b)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--worker", action="store_true")
+    ap.add_argument("--method")
+    ap.add_argument("--pairs")
+    ap.add_argument("--out")
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--n", type=int, default=30)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--intervals", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100])
+    ap.add_argument("--competitor-pairs", type=int, default=30)
+    ap.add_argument("--tag", default="cpu")
+    args = ap.parse_args()
+    if args.worker:
+        return worker(args)
+    from solve_bench import regular_pairs
+
+    n_pairs = max(max(args.sizes), args.competitor_pairs)
+    pairs = regular_pairs(n_pairs)
+    tmp = os.path.join(RESULTS, f".compare_{args.tag}")
+    os.makedirs(tmp, exist_ok=True)
+    pf = os.path.join(tmp, "pairs.npy")
+    np.save(pf, pairs)
+    k = args.competitor_pairs
+    res = dict(date=time.strftime("%Y-%m-%d %H:%M"), machine=f"{platform.machine()} {os.cpu_count()} cores", jax=jax.__version__,
+               python=platform.python_version(), command="PYTHONPATH=. .venv/bin/python benchmarks/compare_bench.py " + " ".join(sys.argv[1:]),
+               pairs=pairs.tolist(), methods=[])
+    out_json = os.path.join(RESULTS, f"compare_{args.tag}.json")
+
+    def save():
+        with open(out_json, "w") as fh:
+            json.dump(res, fh, indent=2, default=float)
+        if any(m["method"] == "ffjax" for m in res["methods"]):
+            write_markdown(res)
+
+    res["methods"].append(run_worker(["--method", "scipy", "--pairs", pf, "--n", str(k)], "scipy", tmp))
+    save()
+    res["methods"].append(run_worker(["--method", "casadi", "--pairs", pf, "--n", str(k), "--intervals", str(args.intervals)], "casadi", tmp))
+    save()
+    for b in args.sizes:
+        res["methods"].append(run_worker(["--method", "ffjax", "--pairs", pf, "--batch", str(b), "--steps", str(args.steps),
+                                          "--repeats", str(args.repeats if b < 1000 else 1)], f"ffjax{b}", tmp))
+        save()
+
+
+def write_markdown(res):
+    ms = res["methods"]
+    ff = [m for m in ms if m["method"] == "ffjax"]
+    big = max(ff, key=lambda m: m["batch"])
+    ref = np.array([np.nan if c is None else c for c in big["cost_optimal"]])
+    lines = [f"# ffjax vs solve_bvp vs CasADi + IPOPT, planar2, T = 4 s", "",
+             f"{res['date']}, {res['machine']}, Python {res['python']}, jax {res['jax']}, float64.  Command: `{res['command']}`.", "",
+             "Same regular planar2 pairs for every method (straight line regular); times include each method's "
+             "straight-line reference and guess; compile/setup apart.  Cost agreement: max relative difference "
+             f"from ffjax's cost_optimal (batch {big['batch']}, 200 RK4 steps) over the pairs both converged.", "",
+             "| method | pairs | converged | setup / compile s | run s per pair | pairs/s | ffjax pairs/s ÷ this | max rel. cost diff vs ffjax | peak RSS GiB |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    best = max(m["pairs_per_s"] for m in ff)
+    for m in ms:
+        if m["method"] == "ffjax":
+            name = f"ffjax, batch {m['batch']}"
+            n, setup = m["batch"], m["compile_s"]
+            spread = f" ({min(m['run_s']) / m['batch']:.4g}-{max(m['run_s']) / m['batch']:.4g})"
+        else:
+            name = {"scipy_solve_bvp": "scipy solve_bvp (ffjax jnp callbacks, FD Jacobian, tol 1e-6)",
+                    "casadi_ipopt_hermite_simpson": f"CasADi + IPOPT, Hermite-Simpson {m.get('intervals')} intervals"}[m["method"]]
+            n, setup, spread = m["n"], m["setup_s"], ""
+        cs = [c for c in m["cost_optimal"]]
+        d = [rel(c, ref[i]) for i, c in enumerate(cs[: len(ref)]) if c is not None]
+        d = [x for x in d if x is not None]
+        lines.append(f"| {name} | {n} | {m['converged']} | {setup:.1f} | {m['per_pair_s']:.4g}{spread} | {m['pairs_per_s']:.3g} | "
+                     f"{best / m['pairs_per_s']:.3g} | {max(d) if d else float('nan'):.2g} | {m['peak_rss_gib']:.2f} |")
+    lines += ["", "ffjax stage split (last timed run, s):", "",
+              "| batch | host IK | prepare (straight line + guess) | shoot | finalize | total | max / median LM iterations |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for m in ff:
+        s = m["stages_run"]
+        lines.append(f"| {m['batch']} | {s['host_ik']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
+                     f"{m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
+    with open(os.path.join(RESULTS, "compare.md"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
