@@ -39,17 +39,44 @@ def cmd_reference(args) -> int:
 
 def cmd_solve(args) -> int:
     import ffjax.solution as fs
+    from ffjax.costs import BUILTIN
     from ffjax.system import preset
 
     system = preset(args.system)
     config = fs.SingleShooting(steps=args.steps)
+    cost = BUILTIN[args.cost]
     t = time.perf_counter()
-    sol = fs.solve(system, args.start, args.goal, args.time, solver=config)
+    if args.time == "free":
+        from ffjax.free_time import solve_free_time
+
+        if args.time_weight is None:
+            raise ValueError("--time free needs --time-weight W (the price of a second; W > 0)")
+        if args.goal_velocity is not None:
+            raise ValueError("--time free is for fixed goals: drop --goal-velocity")
+        sol = solve_free_time(system, args.start, args.goal, time_weight=args.time_weight, time_guess=args.time_guess,
+                              solver=config, cost=cost)
+    else:
+        if args.time_weight is not None:
+            raise ValueError("--time-weight goes with --time free")
+        sol = fs.solve(system, args.start, args.goal, args.time, solver=config, cost=cost, goal_velocity=args.goal_velocity)
     rec = sol.to_dicts()[0]
-    out = dict(system=system.name, start=list(args.start), goal=list(args.goal), time=args.time, **rec,
-               steps=args.steps, wall_s=time.perf_counter() - t)
+    out = dict(system=system.name, start=list(args.start), goal=list(args.goal), **rec, cost=args.cost, steps=args.steps)
+    if args.time == "free":
+        out.update(time_free=True, time_weight=args.time_weight,
+                   total_objective=None if rec["objective"] is None else rec["objective"] + args.time_weight * rec["time"])
+    out["wall_s"] = time.perf_counter() - t
     _print_json(out) if args.json else print(_human(out))
     return 0
+
+
+def _time_arg(value: str):
+    """``--time``: seconds, or ``free`` (solve only)."""
+    if value == "free":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--time takes seconds or 'free', got {value!r}") from None
 
 
 def cmd_study(args) -> int:
@@ -93,6 +120,8 @@ def _human(d: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from ffjax.costs import BUILTIN
+
     parser = argparse.ArgumentParser(prog="ffjax", description="Optimal trajectories of free-floating space manipulators")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -101,8 +130,17 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reference)
 
-    p = sub.add_parser("solve", help="torque-optimal trajectory of one pair")
+    p = sub.add_parser("solve", help="optimal trajectory of one pair")
     _common(p)
+    p.set_defaults(time=4.0)
+    for action in p._actions:
+        if action.dest == "time":
+            action.type, action.help = _time_arg, "time of motion T (s), or 'free' (with --time-weight)"
+    p.add_argument("--time-weight", type=float, default=None, help="free time: price W of a second, cost int (L + W) dt")
+    p.add_argument("--time-guess", type=float, default=4.0, help="free time: the first guess of T (s)")
+    p.add_argument("--cost", default="torque", choices=sorted(BUILTIN),
+                   help="running cost (ffjax.costs.BUILTIN; 'torque' is the paper's)")
+    p.add_argument("--goal-velocity", type=float, nargs="+", default=None, help="final end-effector velocity (m/s)")
     p.add_argument("--steps", type=int, default=200, help="RK4 steps of the extremal")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffjax import kinematics as kin
+from ffjax.costs import is_quadratic, torque_norm
 from ffjax.dynamics import forward_dynamics
 from ffjax.linalg import cholesky_solve
 from ffjax.scalarize import fold
@@ -35,13 +36,14 @@ from ffjax.system import System
 Array = jax.Array
 
 
-def torque_norm(x: Array, u: Array, t, system: System) -> Array:
-    """The paper's running cost ``L = u^T u / 2`` (eq 27)."""
-    return 0.5 * jnp.dot(u, u)
+__all__ = ["Problem", "dynamics", "hamiltonian", "optimal_control", "extremal_rhs", "terminal_function",
+           "transversality", "torque_norm", "no_wrench", "is_quadratic"]
 
 
 def no_wrench(t, x, system: System) -> tuple[Array, Array]:
-    """No force or torque on the satellite (free floating)."""
+    """No force or torque on the satellite (free floating).  A wrench model is any
+    ``(t, x, system) -> (force, torque)`` (inertial frame, torque about the satellite CoM;
+    see :mod:`ffjax.wrench`)."""
     return jnp.zeros(3), jnp.zeros(3)
 
 
@@ -61,7 +63,8 @@ class Problem:
     goal_velocity: Array  # (n_task,) final end-effector velocity (a moving grasp point)
     duration: Array  # () final time tf (t0 = 0)
     cost: Callable = field(metadata=dict(static=True), default=torque_norm)
-    cost_is_quadratic: bool = field(metadata=dict(static=True), default=True)
+    # None: ask the cost (:func:`ffjax.costs.is_quadratic`); True: one Newton step for u.
+    cost_is_quadratic: bool | None = field(metadata=dict(static=True), default=None)
     wrench: Callable = field(metadata=dict(static=True), default=no_wrench)
     terminal: tuple = field(metadata=dict(static=True), default=("position", "velocity"))
     control_newton_steps: int = field(metadata=dict(static=True), default=8)
@@ -95,7 +98,8 @@ def optimal_control(problem: Problem, x: Array, lam: Array, t) -> Array:
     dh_du = jax.grad(lambda u: hamiltonian(problem, x, u, lam, t))
     d2l_du2 = jax.hessian(lambda u: problem.cost(x, u, t, sys))
     u = jnp.zeros(sys.n_joints, dtype=x.dtype)
-    steps = 1 if problem.cost_is_quadratic else problem.control_newton_steps
+    quadratic = is_quadratic(problem.cost) if problem.cost_is_quadratic is None else problem.cost_is_quadratic
+    steps = 1 if quadratic else problem.control_newton_steps
     for _ in range(steps):
         u = u - cholesky_solve(d2l_du2(u), dh_du(u))
     return u

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from typing import Callable
 
 import jax
@@ -473,7 +474,11 @@ def scalarize(fun: Callable, max_operations: int = MAX_OPERATIONS) -> Callable:
             outs = _eval(closed.jaxpr, consts, [_split_leaf(x) for x in xs])
             return [_join(o, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
 
-        scalar = jax.make_jaxpr(program)(*avals)
+        try:
+            scalar = jax.make_jaxpr(program)(*avals)
+        except NotImplementedError as err:  # a primitive the scalar evaluator lacks
+            warnings.warn(f"{err}; {getattr(fun, '__name__', fun)!r} runs unscalarized (slower hot loop)", stacklevel=3)
+            return None, None
         if len(scalar.jaxpr.eqns) > max_operations:
             return None, None
         # A nested jit: vmap, scan and while_loop transform its jaxpr once per batching

@@ -1,4 +1,4 @@
-"""``ffjax.solve``: torque-optimal end-effector transfers for one pair or a batch.
+"""``ffjax.solve``: optimal end-effector transfers for one pair or a batch.
 
 Pipeline per pair (every stage is ``jax.vmap``-ed over the batch and compiled once per
 batch size and configuration):
@@ -9,12 +9,19 @@ batch size and configuration):
 4. the extremal re-integrated on the solver grid (trajectory, ``cost_optimal``, peak
    torque) and the optimal torques re-played open loop at a finer step (:mod:`ffjax.openloop`).
 
-Robust mode (host side, only for the lanes that need it): a pair whose straight line is
+Robust mode (host side, only for the lanes that need it).  With a cost other than the
+torque norm, a lane the straight-line guess missed first starts from the torque optimum of
+the same pair (the linear-adjoint guess along that trajectory).  Then a pair whose straight line is
 dynamically singular, or whose single shooting did not converge, is solved by continuation
 in the goal: first to a nearer goal on the same line (half way, then a quarter, until its
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
 warm-started from the previous solution, with the more cautious Nielsen damping
 (``robust_root``).  The path that converged is recorded.
+
+Beyond the paper's problem (a goal velocity, an initial velocity, a satellite wrench): the
+paper's problem for the same pairs and cost is solved first, then a homotopy in those
+inputs (``_homotopy``).  Free final time is :mod:`ffjax.free_time`, multi-start
+:mod:`ffjax.multistart`.
 
 ``converged`` (spec §2) means: every boundary and transversality condition within ``tol``
 and the open-loop replay within ``check_tol`` of the goal position and velocity.
@@ -41,7 +48,7 @@ from ffjax.system import System
 
 Array = jax.Array
 
-PATHS = {0: "single_shooting", 1: "continuation", -1: "none"}
+PATHS = {0: "single_shooting", 1: "continuation", 2: "homotopy", 3: "multi_start", 4: "from_torque_optimum", -1: "none"}
 TORQUE_LIMIT = 15.0  # N m, the LEMUR joints' maximum (Table 2); reported, not imposed
 
 
@@ -83,8 +90,11 @@ class Solution:
     iterations: Array  # total Newton-type iterations (all stages)
     path: Array  # int, PATHS
     reference_singular: Array  # bool
+    paper_problem: Array  # bool: rest to rest, free floating (the straight line applies)
     cost_straight: Array
-    cost_optimal: Array  # cost of the last iterate (an optimum only if converged)
+    cost_optimal: Array  # int u^T u / 2 dt of the last iterate (an optimum only if converged)
+    objective: Array  # int L dt of the solve's running cost (= cost_optimal for the paper's)
+    duration: Array  # time of motion, s
     peak_torque: Array
     peak_torque_straight: Array
     openloop_position_error: Array
@@ -96,8 +106,8 @@ class Solution:
         """JSON-ready records; an unconverged pair gets ``cost_optimal = reduction = None``."""
         n = np.atleast_1d(np.asarray(self.converged)).shape[0]
         a = {k: np.atleast_1d(np.asarray(getattr(self, k))) for k in (
-            "converged", "result", "residual", "iterations", "path", "reference_singular", "cost_straight",
-            "cost_optimal", "peak_torque", "peak_torque_straight", "openloop_position_error", "openloop_velocity_error")}
+            "converged", "result", "residual", "iterations", "path", "reference_singular", "paper_problem",
+            "cost_straight", "cost_optimal", "objective", "duration", "peak_torque", "peak_torque_straight", "openloop_position_error", "openloop_velocity_error")}
         out = []
         for i in range(n):
             num = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731
@@ -112,7 +122,9 @@ class Solution:
                 path=PATHS[int(a["path"][i])],
                 cost_straight=cs,
                 cost_optimal=co,
-                reduction=None if (cs is None or co is None) else 1.0 - co / cs,
+                reduction=None if (cs is None or co is None or not a["paper_problem"][i]) else 1.0 - co / cs,
+                objective=num(a["objective"][i]) if conv else None,
+                time=float(a["duration"][i]),
                 residual=num(a["residual"][i]),
                 iterations=int(a["iterations"][i]),
                 peak_torque=num(a["peak_torque"][i]) if conv else None,
@@ -124,19 +136,23 @@ class Solution:
         return out
 
 
-def make_problem(system: System, x0, goal, duration, cost=ocp.torque_norm, cost_is_quadratic=True, goal_velocity=None) -> ocp.Problem:
+def make_problem(system: System, x0, goal, duration, cost=ocp.torque_norm, cost_is_quadratic=None, goal_velocity=None,
+                 wrench=ocp.no_wrench) -> ocp.Problem:
     goal = jnp.asarray(goal)
     gv = jnp.zeros_like(goal) if goal_velocity is None else jnp.asarray(goal_velocity)
     return ocp.Problem(system=system, x0=jnp.asarray(x0), goal=goal, goal_velocity=gv,
-                       duration=jnp.asarray(duration, dtype=goal.dtype), cost=cost, cost_is_quadratic=cost_is_quadratic)
+                       duration=jnp.asarray(duration, dtype=goal.dtype), cost=cost, cost_is_quadratic=cost_is_quadratic,
+                       wrench=wrench)
 
 
 # --- the jitted, vmapped stages --------------------------------------------------------
 #
-# Every stage takes the per-pair arrays (initial state, start, goal: leading batch axis)
-# and a static ``_Static`` record: the system as a compile-time constant (its parameters
-# are folded into the scalarized hot loop, see ocp.extremal_rhs_function), the cost, the
-# time of motion and the solver options.  Chunks of one study share one compilation.
+# Every stage takes the per-pair arrays (initial state, start, goal: leading batch axis;
+# optionally the final end-effector velocity and the time of motion per pair) and a static
+# ``_Static`` record: the system as a compile-time constant (its parameters are folded into
+# the scalarized hot loop, see ocp.extremal_rhs_function), the cost, the satellite wrench,
+# the default time of motion and the solver options.  Chunks of one study share one
+# compilation; so do the lanes of a scan over the time of motion.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,16 +160,19 @@ class _Static:
     system: Constant
     duration: float
     cost: object
-    cost_is_quadratic: bool
+    cost_is_quadratic: bool | None
     config: SingleShooting
+    wrench: object = ocp.no_wrench
 
-    def problem(self, x0, goal) -> ocp.Problem:
-        return make_problem(self.system.value, x0, goal, self.duration, self.cost, self.cost_is_quadratic)
+    def problem(self, x0, goal, goal_velocity=None, duration=None) -> ocp.Problem:
+        return make_problem(self.system.value, x0, goal, self.duration if duration is None else duration, self.cost,
+                            self.cost_is_quadratic, goal_velocity, self.wrench)
 
 
 def _over_batch(one, *args):
     """``jax.vmap(one)(*args)``; a batch of one runs unbatched (vmap of size 1 measured 3x
-    slower on CPU: its batched tiny matmuls cost more than the plain ones)."""
+    slower on CPU: its batched tiny matmuls cost more than the plain ones).  ``None``
+    arguments (absent per-pair data) pass through."""
     if jax.tree.leaves(args)[0].shape[0] == 1:
         out = one(*jax.tree.map(lambda a: a[0], args))
         return jax.tree.map(lambda a: a[None], out)
@@ -161,12 +180,12 @@ def _over_batch(one, *args):
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
-def _prepare(x0: Array, starts: Array, goals: Array, static: _Static):
-    """Straight line and linear-adjoint guess for a batch of pairs."""
+def _prepare(x0: Array, starts: Array, goals: Array, static: _Static, durations: Array | None = None):
+    """Straight line and linear-adjoint guess for a batch of pairs (rest to rest)."""
     config = static.config
 
-    def one(x, start, goal):
-        p = static.problem(x, goal)
+    def one(x, start, goal, duration):
+        p = static.problem(x, goal, duration=duration)
         nq = p.system.n_q
         ref = straight_line(p.system, p.x0[:nq], start, p.goal, p.duration, steps=config.reference_steps)
         z0 = linear_adjoint_guess(p, ref.t, jnp.concatenate([ref.q, ref.qd], axis=1), ref.u)
@@ -175,121 +194,272 @@ def _prepare(x0: Array, starts: Array, goals: Array, static: _Static):
         z0 = jnp.where(jnp.all(jnp.isfinite(z0)) & ~ref.singular, z0, jnp.nan)
         return ref.cost, ref.peak_torque, ref.singular, z0
 
-    return _over_batch(one, x0, starts, goals)
+    return _over_batch(one, x0, starts, goals, durations)
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
-def _shoot(x0: Array, goals: Array, z0: Array, static: _Static) -> shooting.RootResult:
+def _shoot(x0: Array, goals: Array, z0: Array, static: _Static, goal_velocities: Array | None = None,
+           durations: Array | None = None) -> shooting.RootResult:
     config = static.config
-    return _over_batch(lambda x, g, z: shooting.solve_shooting(static.problem(x, g), z, config.steps, config.root), x0, goals, z0)
+
+    def one(x, g, z, gv, duration):
+        return shooting.solve_shooting(static.problem(x, g, gv, duration), z, config.steps, config.root)
+
+    return _over_batch(one, x0, goals, z0, goal_velocities, durations)
+
+
+def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int):
+    """The extremal from ``[x0, lam0]`` on ``steps`` RK4 steps: ``(objective, cost, peak |u|,
+    open-loop position error, open-loop velocity error, trajectory)``.  ``objective`` is the
+    integral of the problem's running cost, ``cost`` that of ``u^T u / 2`` (spec §2), both
+    integrated with the extremal; the open-loop replay runs at ``steps * check_refine``."""
+    sys, nx = p.system, p.n_state
+    rhs_extremal = ocp.extremal_rhs_function(p)
+
+    def rhs(t, y):
+        yy = y[:-2]
+        u = ocp.optimal_control(p, yy[:nx], yy[nx:], t)
+        running = jnp.stack([p.cost(yy[:nx], u, t, sys), ocp.torque_norm(yy[:nx], u, t, sys)])
+        return jnp.concatenate([rhs_extremal(t, yy), running])
+
+    ys = rk4(rhs, jnp.concatenate([p.x0, lam0, jnp.zeros(2)]), 0.0, p.duration, steps, save=True)
+    t = jnp.linspace(0.0, p.duration, steps + 1)
+    x, lam = ys[:, :nx], ys[:, nx:-2]
+
+    def control_and_rate(xx, ll, tt):
+        ydot = rhs_extremal(tt, jnp.concatenate([xx, ll]))
+        return jax.jvp(lambda a, b, c: ocp.optimal_control(p, a, b, c), (xx, ll, tt), (ydot[:nx], ydot[nx:], jnp.ones_like(tt)))
+
+    u, udot = jax.vmap(control_and_rate)(x, lam, t)
+    x_ol = openloop.replay(p, t, u, udot, steps * check_refine)
+    nq = sys.n_q
+    pos_err = jnp.linalg.norm(end_effector_position(sys, x_ol[:nq]) - p.goal)
+    vel_err = jnp.linalg.norm(end_effector_velocity(sys, x_ol[:nq], x_ol[nq:]) - p.goal_velocity)
+    traj = Trajectory(
+        t=t, q=x[:, :nq], qd=x[:, nq:], u=u,
+        ee_position=jax.vmap(lambda qq: end_effector_position(sys, qq))(x[:, :nq]),
+        ee_velocity=jax.vmap(lambda qq, vv: end_effector_velocity(sys, qq, vv))(x[:, :nq], x[:, nq:]),
+    )
+    return ys[-1, -2], ys[-1, -1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
-def _finalize(x0: Array, goals: Array, z: Array, static: _Static):
-    """Trajectory, cost (integrated with the extremal, RK4) and the open-loop replay."""
+def _finalize(x0: Array, goals: Array, z: Array, static: _Static, goal_velocities: Array | None = None,
+              durations: Array | None = None):
+    """Trajectory, objective and cost (integrated with the extremal, RK4), the open-loop replay."""
     config = static.config
 
-    def one(x_init, goal, zz):
-        p = static.problem(x_init, goal)
-        sys, nx = p.system, p.n_state
-        lam0 = zz[:nx]
-        rhs_extremal = ocp.extremal_rhs_function(p)
+    def one(x_init, goal, zz, gv, duration):
+        p = static.problem(x_init, goal, gv, duration)
+        return extremal_record(p, zz[: p.n_state], config.steps, config.check_refine)
 
-        def rhs(t, y):
-            yy = y[:-1]
-            u = ocp.optimal_control(p, yy[:nx], yy[nx:], t)
-            return jnp.concatenate([rhs_extremal(t, yy), p.cost(yy[:nx], u, t, sys)[None]])
-
-        ys = rk4(rhs, jnp.concatenate([p.x0, lam0, jnp.zeros(1)]), 0.0, p.duration, config.steps, save=True)
-        t = jnp.linspace(0.0, p.duration, config.steps + 1)
-        x, lam = ys[:, :nx], ys[:, nx:-1]
-
-        def control_and_rate(xx, ll, tt):
-            ydot = rhs_extremal(tt, jnp.concatenate([xx, ll]))
-            return jax.jvp(lambda a, b, c: ocp.optimal_control(p, a, b, c), (xx, ll, tt), (ydot[:nx], ydot[nx:], jnp.ones_like(tt)))
-
-        u, udot = jax.vmap(control_and_rate)(x, lam, t)
-        x_ol = openloop.replay(p, t, u, udot, config.steps * config.check_refine)
-        nq = sys.n_q
-        pos_err = jnp.linalg.norm(end_effector_position(sys, x_ol[:nq]) - p.goal)
-        vel_err = jnp.linalg.norm(end_effector_velocity(sys, x_ol[:nq], x_ol[nq:]) - p.goal_velocity)
-        traj = Trajectory(
-            t=t, q=x[:, :nq], qd=x[:, nq:], u=u,
-            ee_position=jax.vmap(lambda qq: end_effector_position(sys, qq))(x[:, :nq]),
-            ee_velocity=jax.vmap(lambda qq, vv: end_effector_velocity(sys, qq, vv))(x[:, :nq], x[:, nq:]),
-        )
-        return ys[-1, -1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
-
-    return _over_batch(one, x0, goals, z)
+    return _over_batch(one, x0, goals, z, goal_velocities, durations)
 
 
 # --- the entry point -------------------------------------------------------------------
 
 
-def validate_pairs(system: System, starts: np.ndarray, goals: np.ndarray, duration: float) -> np.ndarray:
-    """Check shapes, reachability and timing before any computation; returns x0 (B, 2 n_q)."""
+def validate_pairs(system: System, starts: np.ndarray, goals: np.ndarray, duration) -> np.ndarray:
+    """Check shapes, reachability and timing before any computation; returns x0 (B, 2 n_q).
+    ``duration``: one time of motion or one per pair."""
     if starts.ndim != 2 or starts.shape[1] != system.n_task or goals.shape != starts.shape:
         raise ValueError(
             f"start and goal must have {system.n_task} coordinates each for {system.name} "
             f"(a batch: shape (B, {system.n_task})), got {starts.shape} and {goals.shape}")
-    if not (np.isfinite(duration) and duration > 0):
-        raise ValueError(f"time of motion must be > 0, got {duration}")
-    ramp = float(default_ramp(system, duration))
-    if 2.0 * ramp > duration + 1e-12:
-        raise ValueError(f"time of motion {duration} s is shorter than the two {ramp} s ramps of the straight line")
+    durations = np.broadcast_to(np.asarray(duration, dtype=np.float64), (starts.shape[0],))
+    for d in np.unique(durations):
+        if not (np.isfinite(d) and d > 0):
+            raise ValueError(f"time of motion must be > 0, got {d}")
+        ramp = float(default_ramp(system, d))
+        if 2.0 * ramp > d + 1e-12:
+            raise ValueError(f"time of motion {d} s is shorter than the two {ramp} s ramps of the straight line")
     for g in goals:
         inverse_kinematics(system, g, "goal point")
     return np.stack([initial_state(system, s) for s in starts])
 
 
+def _per_pair(name: str, value, batch: int, width: int) -> np.ndarray | None:
+    """``value`` as (batch, width) float64 (one row broadcast to every pair), or None."""
+    if value is None:
+        return None
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim == 1:
+        a = np.broadcast_to(a, (batch, a.shape[0]))
+    if a.shape != (batch, width):
+        raise ValueError(f"{name} must have shape ({width},) or ({batch}, {width}), got {np.shape(value)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return np.array(a)
+
+
 def solve(system: System, start, goal, duration=4.0, *, solver: SingleShooting = SingleShooting(),
-          cost=ocp.torque_norm, cost_is_quadratic: bool = True, throw: bool = False) -> Solution:
-    """Torque-optimal transfer of the end-effector from ``start`` to ``goal`` (rest to rest)
-    in ``duration`` seconds.  ``start``/``goal``: (n_task,) for one pair or (B, n_task) for a
-    batch (the returned :class:`Solution` then has a leading batch axis).  With ``throw``
-    an unconverged pair raises ``RuntimeError`` after the whole batch has been solved."""
+          cost=ocp.torque_norm, cost_is_quadratic: bool | None = None, goal_velocity=None, initial_velocity=None,
+          wrench=ocp.no_wrench, throw: bool = False) -> Solution:
+    """Optimal transfer of the end-effector from ``start`` to ``goal`` in ``duration``
+    seconds.  ``start``/``goal``: (n_task,) for one pair or (B, n_task) for a batch (the
+    returned :class:`Solution` then has a leading batch axis); ``duration`` a number or one
+    per pair (B,).  With ``throw`` an unconverged pair raises ``RuntimeError`` after the
+    whole batch has been solved.
+
+    The paper's problem (the defaults): torque cost, rest to rest, no satellite wrench.
+    Beyond it:
+
+    * ``cost``: any running cost ``L(x, u, t, system)`` (:mod:`ffjax.costs`);
+    * ``goal_velocity``: the final end-effector velocity (n_task,) or (B, n_task): a grasp
+      point moving with the target;
+    * ``initial_velocity``: the initial generalized velocity ``q_dot(t0)`` (n_q,) or
+      (B, n_q): a satellite that starts drifting or tumbling (non-zero momentum), joints
+      at rest or moving;
+    * ``wrench``: forces and torques on the satellite, ``(t, x, system) -> (F_s, H_s)``
+      (:mod:`ffjax.wrench`: thrusters, gravity gradient).
+
+    These are solved by homotopy from the paper's problem: its optimum (from the straight
+    line) is the first guess, then the goal velocity and the initial velocity grow from 0 to
+    their values in ``solver.continuation_steps`` warm-started stages.  The straight line
+    (spec §3) is defined for the paper's problem only: with any of these, ``cost_straight``
+    and ``reduction`` are those of the rest-to-rest free-floating reference for the same
+    pair, reported for orientation (``reduction`` is then ``None``)."""
     if not jax.config.jax_enable_x64:
         warnings.warn("ffjax.solve is running in float32; enable jax_enable_x64 for the 1e-9 tolerances", stacklevel=2)
     starts = np.atleast_2d(np.asarray(start, dtype=np.float64))
     goals = np.atleast_2d(np.asarray(goal, dtype=np.float64))
     single = np.asarray(start).ndim == 1
-    x0 = validate_pairs(system, starts, goals, float(duration))
-    sol = _solve_batch(system, x0, starts, goals, float(duration), solver, cost, cost_is_quadratic)
+    b = starts.shape[0]
+    x0 = validate_pairs(system, starts, goals, duration)
+    durations = np.broadcast_to(np.asarray(duration, dtype=np.float64), (b,))
+    gv = _per_pair("goal_velocity", goal_velocity, b, system.n_task)
+    v0 = _per_pair("initial_velocity", initial_velocity, b, system.n_q)
+    if not callable(cost):
+        raise TypeError(f"cost must be a function L(x, u, t, system), got {cost!r}")
+    if not callable(wrench):
+        raise TypeError(f"wrench must be a function (t, x, system) -> (force, torque), got {wrench!r}")
+    sol = _solve_batch(system, x0, starts, goals, durations, solver, cost, cost_is_quadratic,
+                       goal_velocities=gv, initial_velocities=v0, wrench=wrench)
     if throw and not np.all(np.asarray(sol.converged)):
         bad = np.flatnonzero(~np.asarray(sol.converged)).tolist()
         raise RuntimeError(f"pairs {bad} did not converge (residuals {np.asarray(sol.residual)[bad].tolist()})")
     return jax.tree.map(lambda a: a[0], sol) if single else sol
 
 
-def _solve_batch(system, x0, starts, goals, duration, config, cost, quad) -> Solution:
-    static = _Static(Constant(system), float(duration), cost, quad, config)
-    x0, starts, goals = (jnp.asarray(a) for a in (x0, starts, goals))
-    cost_s, peak_s, singular, z0 = _prepare(x0, starts, goals, static)
-    root = _shoot(x0, goals, z0, static)
-    z = np.array(root.z)
-    residual = np.array(root.residual)
-    result = np.array(root.result)
-    iters = np.array(root.iterations)
-    singular = np.array(singular)
-    ok = (result == shooting.RESULTS.successful) & ~singular
-    path = np.where(ok, 0, -1)
+def _durations_arg(durations, default: float):
+    """Per-pair durations for the stages, or None when all equal the static default."""
+    return None if np.all(durations == default) else jnp.asarray(durations)
+
+
+def _solve_batch(system, x0, starts, goals, durations, config, cost, quad, *, goal_velocities=None,
+                 initial_velocities=None, wrench=ocp.no_wrench) -> Solution:
+    """The whole pipeline for a batch (validated inputs).  ``durations``: a number or (B,)."""
+    b = x0.shape[0]
+    durations = np.broadcast_to(np.asarray(durations, dtype=np.float64), (b,))
+    static = _Static(Constant(system), float(durations[0]), cost, quad, config)
+    dur = _durations_arg(durations, static.duration)
+    paper = _solve_paper_problem(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), dur)
+    extras = goal_velocities is not None or initial_velocities is not None or wrench is not ocp.no_wrench
+    if not extras:
+        return _record(static, paper, jnp.asarray(x0), jnp.asarray(goals), None, dur)
+    return _homotopy(static, paper, np.asarray(x0), np.asarray(goals), goal_velocities, initial_velocities, wrench, dur)
+
+
+def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
+    """Rest to rest, no wrench: straight line, guess, fast path, continuation for the rest."""
+    config = static.config
+    cost_s, peak_s, singular, z0 = _prepare(jnp.asarray(x0), jnp.asarray(starts), jnp.asarray(goals), static, dur)
+    root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
+    out = dict(z=np.array(root.z), residual=np.array(root.residual), result=np.array(root.result),
+               iterations=np.array(root.iterations), singular=np.array(singular), cost_straight=cost_s, peak_straight=peak_s)
+    ok = (out["result"] == shooting.RESULTS.successful) & ~out["singular"]
+    out["path"] = np.where(ok, 0, -1)
+    if config.robust and not np.all(ok) and static.cost is not ocp.torque_norm:
+        _from_torque_optimum(static, out, x0, starts, goals, dur)
+        ok = out["path"] >= 0
     if config.robust and not np.all(ok):
         lanes = np.flatnonzero(~ok)
-        zc, rc, resc, itc, okc = _continuation(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), lanes)
-        z[lanes] = np.where(okc[:, None], zc, z[lanes])
-        residual[lanes] = np.where(okc, rc, residual[lanes])
-        result[lanes] = np.where(okc, resc, result[lanes])
-        iters[lanes] = iters[lanes] + itc
-        path[lanes] = np.where(okc, 1, -1)
-    cost_o, peak_o, pos_err, vel_err, traj = _finalize(x0, goals, jnp.asarray(z), static)
-    conv = (result == shooting.RESULTS.successful) & (residual <= config.root.tol) \
+        zc, rc, resc, itc, okc = _continuation(static, x0, starts, goals, lanes, dur)
+        for key, value in (("z", zc), ("residual", rc), ("result", resc)):
+            out[key][lanes] = np.where(okc.reshape(okc.shape + (1,) * (value.ndim - 1)), value, out[key][lanes])
+        out["iterations"][lanes] += itc
+        out["path"][lanes] = np.where(okc, 1, -1)
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _guess_along(x0: Array, goals: Array, t: Array, x: Array, u: Array, static: _Static, durations: Array | None = None):
+    """Linear-adjoint guesses along given trajectories (t (B, K), x (B, K, 2 n_q), u (B, K, n))."""
+
+    def one(xi, g, tt, xx, uu, d):
+        return linear_adjoint_guess(static.problem(xi, g, duration=d), tt, xx, uu)
+
+    return _over_batch(one, x0, goals, t, x, u, durations)
+
+
+def _from_torque_optimum(static: _Static, out: dict, x0, starts, goals, dur) -> None:
+    """For another cost: lanes the straight-line guess missed start from the torque
+    optimum of the same pair (the paper's problem, solved first), a trajectory that is
+    dynamically consistent and usually near the new optimum.  Updates ``out`` in place."""
+    torque = dataclasses.replace(static, cost=ocp.torque_norm, cost_is_quadratic=None)
+    first = _solve_paper_problem(torque, x0, starts, goals, dur)
+    *_, traj = _finalize(jnp.asarray(x0), jnp.asarray(goals), jnp.asarray(first["z"]), torque, None, dur)
+    z0 = _guess_along(jnp.asarray(x0), jnp.asarray(goals), traj.t, jnp.concatenate([traj.q, traj.qd], axis=-1), traj.u,
+                      static, dur)
+    root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
+    good = (np.asarray(root.result) == shooting.RESULTS.successful) & (first["path"] >= 0) & (out["path"] < 0)
+    for key, value in (("z", root.z), ("residual", root.residual), ("result", root.result)):
+        value = np.asarray(value)
+        out[key] = np.where(good.reshape(good.shape + (1,) * (value.ndim - 1)), value, out[key])
+    out["iterations"] = out["iterations"] + np.where(out["path"] < 0, first["iterations"] + np.asarray(root.iterations), 0)
+    out["path"] = np.where(good, 4, out["path"])
+
+
+def _homotopy(static: _Static, paper: dict, x0, goals, goal_velocities, initial_velocities, wrench, dur) -> Solution:
+    """From the paper's optimum to the problem with a goal velocity, an initial velocity
+    and a satellite wrench: the wrench on at once (warm start), then the velocities grown
+    linearly in ``continuation_steps`` stages; a lane keeps its last converged unknowns."""
+    config = static.config
+    target = dataclasses.replace(static, wrench=wrench,
+                                 config=dataclasses.replace(config, root=config.robust_root))
+    nq = x0.shape[1] // 2
+    x_rest = x0.copy()
+    x_full = x0.copy()
+    if initial_velocities is not None:
+        x_full[:, nq:] = initial_velocities
+    gv_full = np.zeros_like(goals) if goal_velocities is None else goal_velocities
+    out = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in paper.items()}
+    alive = (out["result"] == shooting.RESULTS.successful) & (out["path"] >= 0)
+    stages = config.continuation_steps if (goal_velocities is not None or initial_velocities is not None) else 0
+    for stage in range(stages + 1):
+        s = stage / stages if stages else 1.0
+        xs = x_rest + s * (x_full - x_rest)
+        root = _shoot(jnp.asarray(xs), jnp.asarray(goals), jnp.asarray(out["z"]), target, jnp.asarray(s * gv_full), dur)
+        good = np.asarray(root.result) == shooting.RESULTS.successful
+        # Lanes still in the homotopy take this stage's record (a failure stays on record).
+        out["z"] = np.where((alive & good)[:, None], np.asarray(root.z), out["z"])
+        for key, value in (("residual", root.residual), ("result", root.result)):
+            out[key] = np.where(alive, np.asarray(value), out[key])
+        out["iterations"] = out["iterations"] + np.where(alive, np.asarray(root.iterations), 0)
+        alive = alive & good
+    out["path"] = np.where(alive, 2, -1)
+    return _record(target, out, jnp.asarray(x_full), jnp.asarray(goals), jnp.asarray(gv_full), dur, paper_reference=False)
+
+
+def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_reference: bool = True) -> Solution:
+    """Finalize the lanes and apply the converged test (spec §2)."""
+    config = static.config
+    objective, cost_o, peak_o, pos_err, vel_err, traj = _finalize(x0, goals, jnp.asarray(out["z"]), static,
+                                                                   goal_velocities, dur)
+    residual, result = out["residual"], out["result"]
+    conv = (result == shooting.RESULTS.successful) & (residual <= config.root.tol) & (out["path"] >= 0) \
         & (np.asarray(pos_err) <= config.check_tol) & (np.asarray(vel_err) <= config.check_tol)
+    singular = jnp.asarray(out["singular"])
+    b = x0.shape[0]
+    duration = jnp.full((b,), static.duration) if dur is None else jnp.asarray(dur)
     return Solution(
         converged=jnp.asarray(conv), result=jnp.asarray(result), residual=jnp.asarray(residual),
-        iterations=jnp.asarray(iters), path=jnp.asarray(path), reference_singular=jnp.asarray(singular),
-        cost_straight=jnp.where(jnp.asarray(singular), jnp.nan, cost_s), cost_optimal=cost_o,
-        peak_torque=peak_o, peak_torque_straight=jnp.where(jnp.asarray(singular), jnp.nan, peak_s),
-        openloop_position_error=pos_err, openloop_velocity_error=vel_err, unknowns=jnp.asarray(z), trajectory=traj,
+        iterations=jnp.asarray(out["iterations"]), path=jnp.asarray(out["path"]), reference_singular=singular,
+        paper_problem=jnp.full((b,), paper_reference),
+        cost_straight=jnp.where(singular, jnp.nan, out["cost_straight"]), cost_optimal=cost_o, objective=objective,
+        duration=duration,
+        peak_torque=peak_o, peak_torque_straight=jnp.where(singular, jnp.nan, out["peak_straight"]),
+        openloop_position_error=pos_err, openloop_velocity_error=vel_err, unknowns=jnp.asarray(out["z"]), trajectory=traj,
     )
 
 
@@ -297,17 +467,18 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, np.repeat(a[:1], n - a.shape[0], axis=0)], axis=0) if a.shape[0] < n else a
 
 
-def _continuation(static: _Static, x0, starts, goals, lanes):
+def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
     """Continuation in the goal for the given lanes, padded to the batch size (no recompile)."""
     b = x0.shape[0]
     k = lanes.shape[0]
     x0l, sl, gl = (_pad(a[lanes], b) for a in (x0, starts, goals))
+    dl = None if dur is None else jnp.asarray(_pad(np.asarray(dur)[lanes], b))
     alpha0 = np.full(b, 0.5)
     z = None
     regular = np.zeros(b, bool)
     for _ in range(4):  # nearer goals until the straight line is regular
         sub = sl + alpha0[:, None] * (gl - sl)
-        _, _, sing, z_try = _prepare(jnp.asarray(x0l), jnp.asarray(sl), jnp.asarray(sub), static)
+        _, _, sing, z_try = _prepare(jnp.asarray(x0l), jnp.asarray(sl), jnp.asarray(sub), static, dl)
         sing = np.asarray(sing)
         z = np.asarray(z_try) if z is None else np.where((~regular)[:, None], np.asarray(z_try), z)
         regular = regular | ~sing
@@ -321,7 +492,7 @@ def _continuation(static: _Static, x0, starts, goals, lanes):
     robust = dataclasses.replace(static, config=dataclasses.replace(config, root=config.robust_root))
     for stage in range(config.continuation_steps + 1):
         alpha = alpha0 + (1.0 - alpha0) * stage / config.continuation_steps
-        root = _shoot(jnp.asarray(x0l), jnp.asarray(sl + alpha[:, None] * (gl - sl)), jnp.asarray(z), robust)
+        root = _shoot(jnp.asarray(x0l), jnp.asarray(sl + alpha[:, None] * (gl - sl)), jnp.asarray(z), robust, None, dl)
         total_it += np.asarray(root.iterations)
         good = np.asarray(root.result) == shooting.RESULTS.successful
         ok = ok & good

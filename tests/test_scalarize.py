@@ -60,13 +60,15 @@ def test_traced_system_falls_back_to_the_plain_function():
     np.testing.assert_allclose(np.asarray(out), np.asarray(path_tangent(SYSTEM, q, jnp.array([0.1, 0.0]))), rtol=1e-12)
 
 
-def test_operation_limit_falls_back_and_unsupported_primitive_is_named():
+def test_operation_limit_and_unsupported_primitive_fall_back():
     f = lambda x: jnp.sin(x) * x + 1.0  # noqa: E731
     x = jnp.linspace(0.0, 1.0, 5)
     np.testing.assert_allclose(np.asarray(scalarize(f, max_operations=1)(x)), np.asarray(f(x)), rtol=0)
     np.testing.assert_allclose(np.asarray(scalarize(f)(x)), np.asarray(f(x)), rtol=1e-15)
-    with pytest.raises(NotImplementedError, match="cumsum"):
-        jax.make_jaxpr(scalarize(jnp.cumsum))(x)
+    # An unsupported primitive is named in a warning and the plain function runs instead.
+    with pytest.warns(UserWarning, match="cumsum"):
+        out = scalarize(jnp.cumsum)(x)
+    np.testing.assert_allclose(np.asarray(out), np.cumsum(np.asarray(x)), rtol=1e-15)
 
 
 def test_unrolled_solve_pivots():

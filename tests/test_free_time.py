@@ -1,0 +1,47 @@
+"""Free final time: T as an unknown with H(tf) = 0, checked against a scan over fixed T."""
+
+import numpy as np
+import pytest
+
+from ffjax import solution as fs
+from ffjax.free_time import solve_free_time
+from ffjax.system import planar2
+
+SYSTEM = planar2()
+START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
+CONFIG = fs.SingleShooting(steps=100, reference_steps=50)
+WEIGHT = 1e-2
+
+
+@pytest.fixture(scope="module")
+def free():
+    return solve_free_time(SYSTEM, START, GOAL, time_weight=WEIGHT, time_guess=4.0, solver=CONFIG)
+
+
+def test_free_time_converges_with_zero_final_hamiltonian(free):
+    r = free.to_dicts()[0]
+    assert r["converged"], r
+    assert r["residual"] <= 1e-9  # includes H(tf) + w = 0
+    # J = C / T^3 + w T for this cost (roughly): the optimum is well inside (1, 16) s.
+    assert 2.5 < r["time"] < 4.0
+    assert r["reduction"] is None  # not the paper's fixed-time problem
+
+
+def test_free_time_is_the_minimum_of_a_fixed_time_scan(free):
+    t_star = float(free.duration)
+    grid = t_star * np.array([0.9, 0.95, 1.0, 1.05, 1.1])
+    scan = fs.solve(SYSTEM, np.tile(START, (5, 1)), np.tile(GOAL, (5, 1)), grid, solver=CONFIG)
+    assert np.all(np.asarray(scan.converged))
+    j = np.asarray(scan.cost_optimal) + WEIGHT * grid
+    assert np.argmin(j) == 2
+    a, b, c = np.polyfit(grid, j, 2)
+    assert -b / (2 * a) == pytest.approx(t_star, rel=2e-3)
+    # The fixed-time solve at T* has the free-time solution's cost.
+    assert float(scan.cost_optimal[2]) == pytest.approx(float(free.cost_optimal), rel=1e-7)
+
+
+def test_free_time_rejects_bad_input():
+    with pytest.raises(ValueError, match="time_weight must be > 0"):
+        solve_free_time(SYSTEM, START, GOAL, time_weight=0.0)
+    with pytest.raises(ValueError, match="bounds must satisfy"):
+        solve_free_time(SYSTEM, START, GOAL, time_weight=1e-2, time_guess=4.0, bounds=(5.0, 8.0))
