@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(VENV)/bin/python -m pip install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install study test bench
+.PHONY: install study test bench bench-compare
 install: $(STAMP)
 
 # The paper's planar 2-DOF Monte Carlo study: 30 random pairs, seed 0, T = 4 s.
@@ -22,3 +22,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/solve_bench.py
+
+# ffjax vs scipy solve_bvp vs CasADi + IPOPT on the same planar2 pairs (issue 7; CPU, ~25 min).
+bench-compare: $(STAMP)
+	$(VENV)/bin/python -m pip install -q -c constraints.txt -e ".[bench]"
+	PYTHONPATH=. $(VENV)/bin/python benchmarks/compare_bench.py --sizes 1 10 100 --competitor-pairs 30

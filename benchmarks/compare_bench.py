@@ -168,7 +168,12 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100])
     ap.add_argument("--competitor-pairs", type=int, default=30)
     ap.add_argument("--tag", default="cpu")
+    ap.add_argument("--reuse", action="store_true", help="reuse competitor results of an earlier run (same pairs)")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite compare.md from compare_<tag>.json")
     args = ap.parse_args()
+    if args.markdown_only:
+        with open(os.path.join(RESULTS, f"compare_{args.tag}.json")) as fh:
+            return write_markdown(json.load(fh))
     if args.worker:
         return worker(args)
     from solve_bench import regular_pairs
@@ -180,7 +185,9 @@ def main():
     pf = os.path.join(tmp, "pairs.npy")
     np.save(pf, pairs)
     k = args.competitor_pairs
-    res = dict(date=time.strftime("%Y-%m-%d %H:%M"), machine=f"{platform.machine()} {os.cpu_count()} cores", jax=jax.__version__,
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "ffjax"], capture_output=True, text=True, cwd=HERE).stdout.strip()
+    res = dict(commit=commit, ffjax_working_tree_modified=bool(dirty), date=time.strftime("%Y-%m-%d %H:%M"), machine=f"{platform.machine()} {os.cpu_count()} cores", jax=jax.__version__,
                python=platform.python_version(), command="PYTHONPATH=. .venv/bin/python benchmarks/compare_bench.py " + " ".join(sys.argv[1:]),
                pairs=pairs.tolist(), methods=[])
     out_json = os.path.join(RESULTS, f"compare_{args.tag}.json")
@@ -191,9 +198,19 @@ def main():
         if any(m["method"] == "ffjax" for m in res["methods"]):
             write_markdown(res)
 
-    res["methods"].append(run_worker(["--method", "scipy", "--pairs", pf, "--n", str(k)], "scipy", tmp))
+    def reuse(tag):  # --reuse: keep a competitor's result from an earlier run on the same pairs
+        f = os.path.join(tmp, f"{tag}.json")
+        if args.reuse and os.path.exists(f):
+            with open(f) as fh:
+                r = json.load(fh)
+            r["reused_from_earlier_run"] = True
+            return r
+        return None
+
+    res["methods"].append(reuse("scipy") or run_worker(["--method", "scipy", "--pairs", pf, "--n", str(k)], "scipy", tmp))
     save()
-    res["methods"].append(run_worker(["--method", "casadi", "--pairs", pf, "--n", str(k), "--intervals", str(args.intervals)], "casadi", tmp))
+    res["methods"].append(reuse("casadi") or run_worker(["--method", "casadi", "--pairs", pf, "--n", str(k),
+                                                          "--intervals", str(args.intervals)], "casadi", tmp))
     save()
     for b in args.sizes:
         res["methods"].append(run_worker(["--method", "ffjax", "--pairs", pf, "--batch", str(b), "--steps", str(args.steps),
@@ -211,6 +228,9 @@ def write_markdown(res):
              "Same regular planar2 pairs for every method (straight line regular); times include each method's "
              "straight-line reference and guess; compile/setup apart.  Cost agreement: max relative difference "
              f"from ffjax's cost_optimal (batch {big['batch']}, 200 RK4 steps) over the pairs both converged.", "",
+             "Run s per pair: mean over all pairs (failures included); in brackets the spread of the ffjax repeats, "
+             "or the median per pair of a competitor.",
+             "",
              "| method | pairs | converged | setup / compile s | run s per pair | pairs/s | ffjax pairs/s ÷ this | max rel. cost diff vs ffjax | peak RSS GiB |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     best = max(m["pairs_per_s"] for m in ff)
@@ -222,18 +242,19 @@ def write_markdown(res):
         else:
             name = {"scipy_solve_bvp": "scipy solve_bvp (ffjax jnp callbacks, FD Jacobian, tol 1e-6)",
                     "casadi_ipopt_hermite_simpson": f"CasADi + IPOPT, Hermite-Simpson {m.get('intervals')} intervals"}[m["method"]]
-            n, setup, spread = m["n"], m["setup_s"], ""
+            n, setup = m["n"], m["setup_s"]
+            spread = f" (median {np.median([p['wall_s'] for p in m['per_pair']]):.3g})"
         cs = [c for c in m["cost_optimal"]]
         d = [rel(c, ref[i]) for i, c in enumerate(cs[: len(ref)]) if c is not None]
         d = [x for x in d if x is not None]
         lines.append(f"| {name} | {n} | {m['converged']} | {setup:.1f} | {m['per_pair_s']:.4g}{spread} | {m['pairs_per_s']:.3g} | "
                      f"{best / m['pairs_per_s']:.3g} | {max(d) if d else float('nan'):.2g} | {m['peak_rss_gib']:.2f} |")
     lines += ["", "ffjax stage split (last timed run, s):", "",
-              "| batch | host IK | prepare (straight line + guess) | shoot | finalize | total | max / median LM iterations |",
+              "| batch | host (IK, checks) | prepare (straight line + guess) | shoot | finalize | total | max / median LM iterations |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
     for m in ff:
         s = m["stages_run"]
-        lines.append(f"| {m['batch']} | {s['host_ik']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
+        lines.append(f"| {m['batch']} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
                      f"{m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
     with open(os.path.join(RESULTS, "compare.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")

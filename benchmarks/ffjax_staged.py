@@ -1,68 +1,73 @@
-"""ffjax's batched solve with a timer on every stage (for the benchmarks and the profile).
+"""``ffjax.solve`` with a timer on every stage (for the benchmarks and the profile).
 
-The same pipeline as ``ffjax.solution._solve_batch`` (straight line + guess, single
-shooting, continuation for failed or singular lanes when ``robust``, finalize with the
-open-loop check), calling its jitted stages one by one and blocking after each, so the
-time splits into ``prepare`` / ``shoot`` / ``continuation`` / ``finalize``.  The first call
-for a batch size includes the compilation of each stage; call twice and take the second
-for run time.  Results are the same as ``ffjax.solve`` (same stages, same host logic).
+Calls the public ``ffjax.solve`` and, for the duration of the call, wraps the jitted
+stages of ``ffjax.solution`` (``_prepare``: straight line + guess, ``_shoot``: single
+shooting, ``_continuation``: the robust mode's lanes, ``_finalize``: trajectory, cost,
+open-loop check) so that each blocks on its result and adds its wall time to its stage
+(stages called inside the continuation count as continuation).  Host work (IK of the
+starts, validation, the converged test) is ``total`` minus the stages.  The first call for
+a batch size includes compilation; call again for run time.  Nothing in ffjax changes:
+the wrappers are removed when the call returns.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ffjax import shooting
+import ffjax
 from ffjax import solution as fs
-from ffjax.constant import Constant
+
+STAGES = ("_prepare", "_shoot", "_continuation", "_finalize")
+
+
+@contextlib.contextmanager
+def _timed_stages(times: dict, first_shoot: dict):
+    saved = {name: getattr(fs, name) for name in STAGES}
+    depth = [0]
+
+    def wrap(name, fn):
+        def timed(*a, **k):
+            outer = depth[0] == 0
+            depth[0] += 1
+            t = time.perf_counter()
+            try:
+                out = jax.block_until_ready(fn(*a, **k))
+            finally:
+                depth[0] -= 1
+            if outer:
+                times[name.strip("_")] += time.perf_counter() - t
+                if name == "_shoot" and "iterations" not in first_shoot:
+                    first_shoot["iterations"] = np.asarray(out.iterations)
+            return out
+        return timed
+
+    for name, fn in saved.items():
+        setattr(fs, name, wrap(name, fn))
+    try:
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(fs, name, fn)
 
 
 def timed_solve(system, starts: np.ndarray, goals: np.ndarray, duration: float, config: fs.SingleShooting) -> tuple[dict, dict]:
     """Returns (per-pair arrays, stage times in s).  ``starts``/``goals``: (B, n_task)."""
-    tm = {}
+    tm = {name.strip("_"): 0.0 for name in STAGES}
+    first = {}
     t0 = time.perf_counter()
-    x0 = fs.validate_pairs(system, starts, goals, float(duration))  # IK of the starts (host)
-    static = fs._Static(Constant(system), float(duration), fs.ocp.torque_norm, True, config)
-    x0j, sj, gj = (jnp.asarray(a) for a in (x0, starts, goals))
-    tm["host_ik"] = time.perf_counter() - t0
-
-    t = time.perf_counter()
-    cost_s, peak_s, singular, z0 = jax.block_until_ready(fs._prepare(x0j, sj, gj, static))
-    tm["prepare"] = time.perf_counter() - t
-    t = time.perf_counter()
-    root = jax.block_until_ready(fs._shoot(x0j, gj, z0, static))
-    tm["shoot"] = time.perf_counter() - t
-    z = np.array(root.z)
-    residual = np.array(root.residual)
-    result = np.array(root.result)
-    iters = np.array(root.iterations)
-    singular = np.array(singular)
-    ok = (result == shooting.RESULTS.successful) & ~singular
-    path = np.where(ok, 0, -1)
-    n_cont = 0
-    t = time.perf_counter()
-    if config.robust and not np.all(ok):
-        lanes = np.flatnonzero(~ok)
-        n_cont = int(lanes.size)
-        zc, rc, resc, itc, okc = fs._continuation(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), lanes)
-        z[lanes] = np.where(okc[:, None], zc, z[lanes])
-        residual[lanes] = np.where(okc, rc, residual[lanes])
-        result[lanes] = np.where(okc, resc, result[lanes])
-        iters[lanes] = iters[lanes] + itc
-        path[lanes] = np.where(okc, 1, -1)
-    tm["continuation"] = time.perf_counter() - t
-    t = time.perf_counter()
-    cost_o, peak_o, pos_err, vel_err, _ = jax.block_until_ready(fs._finalize(x0j, gj, jnp.asarray(z), static))
-    tm["finalize"] = time.perf_counter() - t
-    conv = (result == shooting.RESULTS.successful) & (residual <= config.root.tol) \
-        & (np.asarray(pos_err) <= config.check_tol) & (np.asarray(vel_err) <= config.check_tol)
+    with _timed_stages(tm, first):
+        sol = ffjax.solve(system, starts, goals, duration, solver=config)
+        jax.block_until_ready(sol)
     tm["total"] = time.perf_counter() - t0
-    out = dict(converged=conv, singular=singular, path=path, iterations=iters,
-               shoot_iterations=np.asarray(root.iterations), residual=residual,
-               cost_straight=np.where(singular, np.nan, np.asarray(cost_s)),
-               cost_optimal=np.where(conv, np.asarray(cost_o), np.nan), n_continuation=n_cont)
+    tm["host"] = tm["total"] - sum(tm[name.strip("_")] for name in STAGES)
+    path = np.asarray(sol.path)
+    out = dict(converged=np.asarray(sol.converged), singular=np.asarray(sol.reference_singular), path=path,
+               iterations=np.asarray(sol.iterations), shoot_iterations=first.get("iterations", np.zeros(1, int)),
+               residual=np.asarray(sol.residual), cost_straight=np.asarray(sol.cost_straight),
+               cost_optimal=np.where(np.asarray(sol.converged), np.asarray(sol.cost_optimal), np.nan),
+               n_continuation=int(np.sum(path != 0)) if config.robust else 0)
     return out, tm
