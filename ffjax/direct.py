@@ -364,6 +364,8 @@ def direct_guess(problem: ocp.Problem, options: DirectTranscription = DirectTran
     DIRECT_RESULTS.successful`` (the guess of an unconverged NLP may still be useful).
     Jittable and vmappable over problems (``options`` static)."""
     validate_problem(problem, options)
+    if w0 is not None and tuple(w0.shape) != (options.knots, problem.system.n_joints):
+        raise ValueError(f"w0 must have shape (knots, n_joints) = {(options.knots, problem.system.n_joints)}, got {tuple(w0.shape)}")
     if w0 is None:
         w0 = straight_line_torques(problem, options.knots)
     res = solve_direct(problem, w0, options)
