@@ -9,9 +9,10 @@ batch size and configuration):
 4. the extremal re-integrated on the solver grid (trajectory, ``cost_optimal``, peak
    torque) and the optimal torques re-played open loop at a finer step (:mod:`ffjax.openloop`).
 
-Robust mode (host side, only for the lanes that need it).  With a cost other than the
-torque norm, a lane the straight-line guess missed first starts from the torque optimum of
-the same pair (the linear-adjoint guess along that trajectory).  Then a pair whose straight line is
+A cost other than the torque norm starts from the torque optimum of the same pair instead
+of the straight line (``_from_torque_optimum``).
+
+Robust mode (host side, only for the lanes that need it): a pair whose straight line is
 dynamically singular, or whose single shooting did not converge, is solved by continuation
 in the goal: first to a nearer goal on the same line (half way, then a quarter, until its
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
@@ -363,23 +364,27 @@ def _solve_batch(system, x0, starts, goals, durations, config, cost, quad, *, go
 def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
     """Rest to rest, no wrench: straight line, guess, fast path, continuation for the rest."""
     config = static.config
+    if static.cost is not ocp.torque_norm:
+        return _from_torque_optimum(static, x0, starts, goals, dur)
     cost_s, peak_s, singular, z0 = _prepare(jnp.asarray(x0), jnp.asarray(starts), jnp.asarray(goals), static, dur)
     root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
     out = dict(z=np.array(root.z), residual=np.array(root.residual), result=np.array(root.result),
                iterations=np.array(root.iterations), singular=np.array(singular), cost_straight=cost_s, peak_straight=peak_s)
     ok = (out["result"] == shooting.RESULTS.successful) & ~out["singular"]
     out["path"] = np.where(ok, 0, -1)
-    if config.robust and not np.all(ok) and static.cost is not ocp.torque_norm:
-        _from_torque_optimum(static, out, x0, starts, goals, dur)
-        ok = out["path"] >= 0
-    if config.robust and not np.all(ok):
+    _continue_failed(static, out, ok, x0, starts, goals, dur)
+    return out
+
+
+def _continue_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:
+    """The robust mode for the lanes not ``ok``: continuation in the goal (in place)."""
+    if static.config.robust and not np.all(ok):
         lanes = np.flatnonzero(~ok)
         zc, rc, resc, itc, okc = _continuation(static, x0, starts, goals, lanes, dur)
         for key, value in (("z", zc), ("residual", rc), ("result", resc)):
             out[key][lanes] = np.where(okc.reshape(okc.shape + (1,) * (value.ndim - 1)), value, out[key][lanes])
         out["iterations"][lanes] += itc
         out["path"][lanes] = np.where(okc, 1, -1)
-    return out
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -392,22 +397,24 @@ def _guess_along(x0: Array, goals: Array, t: Array, x: Array, u: Array, static: 
     return _over_batch(one, x0, goals, t, x, u, durations)
 
 
-def _from_torque_optimum(static: _Static, out: dict, x0, starts, goals, dur) -> None:
-    """For another cost: lanes the straight-line guess missed start from the torque
-    optimum of the same pair (the paper's problem, solved first), a trajectory that is
-    dynamically consistent and usually near the new optimum.  Updates ``out`` in place."""
+def _from_torque_optimum(static: _Static, x0, starts, goals, dur) -> dict:
+    """A cost other than the torque norm: the guess is the linear-adjoint guess along the
+    torque optimum of the same pair (the paper's problem, solved first: one compilation
+    shared by every cost), a dynamically consistent trajectory usually near the new
+    optimum.  (From the straight line directly, the fast path missed the planar2 paper pair
+    with ``BUILTIN["satellite_rate"]``.)  Lanes it misses go to the robust mode."""
     torque = dataclasses.replace(static, cost=ocp.torque_norm, cost_is_quadratic=None)
     first = _solve_paper_problem(torque, x0, starts, goals, dur)
     *_, traj = _finalize(jnp.asarray(x0), jnp.asarray(goals), jnp.asarray(first["z"]), torque, None, dur)
     z0 = _guess_along(jnp.asarray(x0), jnp.asarray(goals), traj.t, jnp.concatenate([traj.q, traj.qd], axis=-1), traj.u,
                       static, dur)
     root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
-    good = (np.asarray(root.result) == shooting.RESULTS.successful) & (first["path"] >= 0) & (out["path"] < 0)
-    for key, value in (("z", root.z), ("residual", root.residual), ("result", root.result)):
-        value = np.asarray(value)
-        out[key] = np.where(good.reshape(good.shape + (1,) * (value.ndim - 1)), value, out[key])
-    out["iterations"] = out["iterations"] + np.where(out["path"] < 0, first["iterations"] + np.asarray(root.iterations), 0)
-    out["path"] = np.where(good, 4, out["path"])
+    out = dict(first, z=np.array(root.z), residual=np.array(root.residual), result=np.array(root.result),
+               iterations=first["iterations"] + np.asarray(root.iterations))
+    ok = (out["result"] == shooting.RESULTS.successful) & (first["path"] >= 0)
+    out["path"] = np.where(ok, 4, -1)
+    _continue_failed(static, out, ok, x0, starts, goals, dur)
+    return out
 
 
 def _homotopy(static: _Static, paper: dict, x0, goals, goal_velocities, initial_velocities, wrench, dur) -> Solution:

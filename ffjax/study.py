@@ -112,7 +112,7 @@ def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.S
         sharding = _device_sharding()
         if sharding is not None:
             x0, starts, goals = (jax.device_put(a, sharding) for a in (x0, starts, goals))
-        sol = fs._solve_batch(system, x0, starts, goals, duration, config, fs.ocp.torque_norm, True)
+        sol = fs._solve_batch(system, x0, starts, goals, duration, config, fs.ocp.torque_norm, None)
         for j, d in zip(idx, sol.to_dicts()[: idx.size]):
             recs[j] = d
     for j in np.flatnonzero(~ok):

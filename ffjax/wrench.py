@@ -31,8 +31,11 @@ def _vector(name: str, v) -> tuple[float, float, float]:
 
 @dataclasses.dataclass(frozen=True)
 class ThrusterBurn:
-    """A constant force and torque between ``t_on`` and ``t_off`` with smooth (raised
-    cosine) edges of ``ramp`` seconds, so that the integrators keep their order."""
+    """A constant force and torque between ``t_on`` and ``t_off``, switched on and off over
+    ``ramp`` seconds by a C^3 smoothstep ``35 s^4 - 84 s^5 + 70 s^6 - 20 s^7`` so that RK4
+    keeps its fourth order (a raised-cosine edge, only C^1, left 1e-5 N s errors in the
+    momentum at 100 steps).  ``ramp = 0`` is a hard switch: then put the switch times on
+    the integration grid."""
 
     force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N
     torque: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N m
@@ -52,7 +55,7 @@ class ThrusterBurn:
             return jnp.where((t >= self.t_on) & (t <= self.t_off), 1.0, 0.0)
         up = jnp.clip((t - self.t_on) / self.ramp, 0.0, 1.0)
         down = jnp.clip((self.t_off - t) / self.ramp, 0.0, 1.0)
-        edge = lambda s: 0.5 - 0.5 * jnp.cos(jnp.pi * s)  # noqa: E731
+        edge = lambda s: s**4 * (35.0 + s * (-84.0 + s * (70.0 - 20.0 * s)))  # noqa: E731
         return edge(up) * edge(down)
 
     def __call__(self, t, x: Array, system: System) -> tuple[Array, Array]:

@@ -20,6 +20,7 @@
 # `FFJAX_NOTEBOOK_QUICK=1` (the test suite) uses a coarser time grid.
 
 # %%
+import json
 import os
 
 import jax
@@ -71,6 +72,12 @@ print("optimum of \\ under".ljust(22) + "".join(f"{c:>20s}" for c in names))
 for r, row in zip(names, table):
     print(f"{r:22s}" + "".join(f"{v:20.6g}" for v in row))
 assert np.all(np.argmin(table, axis=0) == np.arange(len(names)))
+gain = 1.0 - np.diag(table) / table[0]  # each optimum against the torque optimum, on its own criterion
+print("own-criterion gain over the torque optimum:", dict(zip(names, np.round(gain, 5).tolist())))
+with open(os.path.join(OUT, "02_cost_table.json"), "w") as fh:
+    json.dump(dict(costs=names, table=table.tolist(), gain_over_torque_optimum=gain.tolist(),
+                   torque_cost=[float(solutions[r].cost_optimal) for r in names],
+                   iterations=[int(solutions[r].iterations) for r in names]), fh, indent=2)
 
 # %% [markdown]
 # Torques and the satellite's attitude along each optimum.

@@ -88,7 +88,7 @@ v0 = np.zeros(system.n_q)
 v0[[0, 2]] = [0.02, 0.02]
 burn = wrench.ThrusterBurn(force=(0.0, 0.5, 0.0), t_on=1.0, t_off=3.0, ramp=0.2)
 sol = ffjax.solve(system, start, goal, 4.0, solver=solver, initial_velocity=v0, wrench=burn)
-rec = ffjax.Solution.to_dicts(jax.tree.map(lambda a: a[None], sol))[0]
+rec = sol.to_dicts()[0]
 print({k: rec[k] for k in ("converged", "path", "residual", "iterations", "cost_optimal", "openloop_position_error")})
 assert rec["converged"]
 
@@ -119,7 +119,7 @@ fig.savefig(os.path.join(OUT, "03_momentum_and_thrusters.png"), dpi=120)
 
 # %%
 capture = ffjax.solve(system, start, goal, 4.0, solver=solver, goal_velocity=[-0.05, 0.0])
-rec = ffjax.Solution.to_dicts(jax.tree.map(lambda a: a[None], capture))[0]
+rec = capture.to_dicts()[0]
 print({k: rec[k] for k in ("converged", "path", "residual", "cost_optimal", "openloop_velocity_error")})
 print("final end-effector velocity:", np.asarray(capture.trajectory.ee_velocity[-1]))
 assert rec["converged"]

@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.interpolate import CubicSpline
 
 from ffjax import dynamics as dyn
 from ffjax import solution as fs
@@ -33,29 +34,31 @@ def test_moving_case_converges_to_the_moving_grasp_point(moving):
 
 
 def test_momentum_history_equals_initial_momentum_plus_impulse(moving):
+    """dP/dt = F_s and dL/dt = H_s + r_s x F_s (eq 5-6): the momentum of the solution,
+    from the body velocities, against the impulse of the inputs integrated on a grid 100x
+    finer than the solver's (the burn's 0.2 s edges are too short for a quadrature on it)."""
     tr = moving.trajectory
     t = np.asarray(tr.t)
     mom = [dyn.momentum(SYSTEM, q, qd) for q, qd in zip(tr.q, tr.qd)]
     lin = np.array([np.asarray(m[0]) for m in mom])
     ang = np.array([np.asarray(m[1]) for m in mom])
-    x = np.concatenate([np.asarray(tr.q), np.asarray(tr.qd)], axis=1)
-    inputs = [BURN(tt, jnp.asarray(xx), SYSTEM) for tt, xx in zip(t, x)]
-    force = np.array([np.asarray(f) for f, _ in inputs])
-    # dL/dt about the origin = H_s + r_s x F_s (r_s the satellite CoM, z = 0 in the plane)
-    r_s = np.concatenate([np.asarray(tr.q[:, :2]), np.zeros((t.size, 1))], axis=1)
-    torque = np.array([np.asarray(h) for _, h in inputs]) + np.cross(r_s, force)
+    fine = np.linspace(0.0, t[-1], 100 * (t.size - 1) + 1)
+    level = np.asarray(BURN.level(jnp.asarray(fine)))
+    force = level[:, None] * np.asarray(BURN.force)
+    r_s = np.stack([CubicSpline(t, np.asarray(tr.q[:, k]))(fine) for k in range(2)] + [np.zeros_like(fine)], axis=1)
+    torque = level[:, None] * np.asarray(BURN.torque) + np.cross(r_s, force)
 
-    def integral(f):  # Simpson on the uniform grid, cumulative at even nodes
-        h = t[1] - t[0]
-        out = [np.zeros(3)]
-        for k in range(2, t.size, 2):
-            out.append(out[-1] + h / 3 * (f[k - 2] + 4 * f[k - 1] + f[k]))
-        return np.array(out)
+    def impulse(f):  # Simpson over each solver interval (100 fine steps), cumulative at the nodes
+        h = fine[1] - fine[0]
+        blocks = f[:-1].reshape(t.size - 1, 100, 3)
+        ends = np.concatenate([blocks[1:, 0], f[-1:]], axis=0)
+        per = h / 3 * (blocks[:, 0] + 4 * blocks[:, 1::2].sum(1) + 2 * blocks[:, 2::2].sum(1) + ends)
+        return np.concatenate([np.zeros((1, 3)), np.cumsum(per, axis=0)])
 
     assert np.abs(lin[0]).max() > 0.1  # the initial momentum is not zero
-    np.testing.assert_allclose(lin[::2] - lin[0], integral(force), atol=1e-6)
-    np.testing.assert_allclose(ang[::2] - ang[0], integral(torque), atol=1e-6)
-    assert abs(lin[-1, 1] - lin[0, 1]) == pytest.approx(0.5 * 1.8, rel=1e-3)  # 0.5 N for 1.8 s (smooth edges)
+    np.testing.assert_allclose(lin - lin[0], impulse(force), atol=1e-7)
+    np.testing.assert_allclose(ang - ang[0], impulse(torque), atol=1e-7)
+    assert lin[-1, 1] - lin[0, 1] == pytest.approx(0.5 * 1.8, rel=1e-9)  # 0.5 N for 2 s less half of each edge
 
 
 def test_wrench_models_and_bad_input():
