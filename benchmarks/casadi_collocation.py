@@ -93,9 +93,11 @@ class CasadiModel:
         self.kinetic = ca.Function("T", [q, qd], [kin])
 
 
-def check_dynamics(system: System, model: CasadiModel, n: int = 20, seed: int = 0) -> dict:
+def check_dynamics(system: System, model: CasadiModel, n: int = 20, seed: int = 0, pitch_bound: float = np.pi) -> dict:
     """Max relative difference of M^{-1}(Q - C qd) (CasADi) and ffjax's forward_dynamics
-    (and of the mass matrices) at ``n`` random states."""
+    (and of the mass matrices) at ``n`` random states (angles uniform in [-pi, pi]; a
+    spatial base's pitch within ``pitch_bound``: at +-pi/2 the Z-Y-X rate matrix is
+    singular and M in q_dot ill-conditioned, which magnifies round-off in the solve)."""
     import jax.numpy as jnp
 
     from ffjax.dynamics import forward_dynamics, mass_matrix
@@ -104,6 +106,8 @@ def check_dynamics(system: System, model: CasadiModel, n: int = 20, seed: int = 
     err_fd = err_m = 0.0
     for _ in range(n):
         q = rng.uniform(-np.pi, np.pi, model.nq)
+        if not model.planar:
+            q[4] = rng.uniform(-pitch_bound, pitch_bound)
         qd = rng.normal(size=model.nq)
         u = rng.normal(size=model.n)
         a_ca = np.asarray(model.forward(q, qd, u)).ravel()
@@ -112,7 +116,7 @@ def check_dynamics(system: System, model: CasadiModel, n: int = 20, seed: int = 
         m_ca = np.asarray(model.mass(q))
         m_fx = np.asarray(mass_matrix(system, jnp.asarray(q)))
         err_m = max(err_m, np.max(np.abs(m_ca - m_fx)) / np.max(np.abs(m_fx)))
-    return dict(states=n, max_rel_err_forward_dynamics=float(err_fd), max_rel_err_mass_matrix=float(err_m))
+    return dict(states=n, pitch_bound=float(pitch_bound), max_rel_err_forward_dynamics=float(err_fd), max_rel_err_mass_matrix=float(err_m))
 
 
 class Collocation:

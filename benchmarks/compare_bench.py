@@ -231,9 +231,9 @@ def write_markdown(res):
              "Run s per pair: mean over all pairs (failures included); in brackets the spread of the ffjax repeats, "
              "or the median per pair of a competitor.",
              "",
-             "| method | pairs | converged | setup / compile s | run s per pair | pairs/s | ffjax pairs/s ÷ this | max rel. cost diff vs ffjax | peak RSS GiB |",
+             f"| method | pairs | converged | setup / compile s | run s per pair | pairs/s | ffjax batch-{big['batch']} pairs/s ÷ this | max rel. cost diff vs ffjax | peak RSS GiB |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    best = max(m["pairs_per_s"] for m in ff)
+    best = big["pairs_per_s"]
     for m in ms:
         if m["method"] == "ffjax":
             name = f"ffjax, batch {m['batch']}"
@@ -256,6 +256,10 @@ def write_markdown(res):
         s = m["stages_run"]
         lines.append(f"| {m['batch']} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
                      f"{m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
+    notes = os.path.join(RESULTS, "compare_notes.md")  # hand-written reading of the numbers
+    if os.path.exists(notes):
+        with open(notes) as fh:
+            lines += ["", fh.read().rstrip("\n")]
     with open(os.path.join(RESULTS, "compare.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")
     print("\n".join(lines))
