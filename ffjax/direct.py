@@ -70,6 +70,7 @@ class DirectTranscription:
     stationarity_tol: float = 1e-8
     eig_floor: float = 1e-8  # floor of the reduced Hessian's eigenvalues, relative to its largest
     max_backtracks: int = 30
+    verbose: bool = False  # print every iteration (jax.debug.print)
 
     def __post_init__(self):
         if not (isinstance(self.knots, int) and self.knots >= 3):
@@ -325,6 +326,9 @@ def solve_direct(problem: ocp.Problem, w0: Array, options: DirectTranscription =
         ok, w_new, xs_new, c_new = _line_search(
             evaluate, m, wf, xs, jnp.where(finite, d, 0.0), c + rho * l1, jnp.dot(m.g, d) - rho * l1, rho, opt.max_backtracks)
         stop = converged | ~finite | ~ok
+        if opt.verbose:
+            jax.debug.print("direct it {i}: cost {c:.10e} |psi| {f:.2e} stat {s:.2e} step ok {o} |d| {d:.2e}",
+                            i=s["it"], c=c, f=feas, s=stat, o=ok, d=jnp.max(jnp.abs(d)))
         code = jnp.where(converged, DIRECT_RESULTS.successful, jnp.where(~finite, DIRECT_RESULTS.nonfinite,
                          jnp.where(~ok, DIRECT_RESULTS.line_search_failed, DIRECT_RESULTS.max_steps_reached)))
         return dict(w=jnp.where(stop, wf, w_new), xs=jnp.where(stop, xs, xs_new), c=jnp.where(stop, c, c_new), nu=nu, rho=rho,
