@@ -24,8 +24,20 @@ Costates for single shooting: the discrete adjoint of the converged NLP,
 ``ocp.transversality``).  :func:`direct_guess` returns ``z0 = [lam_0, nu]``, the argument
 of :func:`ffjax.shooting.solve_shooting`.
 
-Measured (lemur4 paper case, 2-core CPU, noisy: shared with other jobs): see
-``benchmarks/lemur4_paper_case.py`` and ``benchmarks/results/lemur4_paper_case.json``.
+Measured (2-core x86_64 CPU shared with other jobs, load average about 9: noisy):
+
+* planar2 [0.5, 0.3] -> [0.8, 0.6], T = 4 s, 41 knots, 2 substeps: the NLP converges
+  (|psi| <= 1e-10, relative stationarity <= 1e-8) with a cost between the extremal's
+  0.0046389 and 0.0047, and single shooting (100 RK4 steps) from its guess converges in at
+  most 8 LM iterations, guess within 5 % of the extremal's unknowns (tests/test_direct.py).
+* lemur4 paper case, 41 knots, 1 substep: compile 223 s, about 28 s per SQP iteration;
+  NOT converged in 12 iterations: cost 0.4158 -> 0.1915, |psi| 1e-2 -> 5e-4, relative
+  stationarity still 17 (benchmarks/results/lemur4_direct_trace_k41.txt).  The iterate
+  already shows the opposite theta1/theta3 swing of spec §6 (theta1 to -0.92 rad, theta3
+  to +0.84 rad, final rates -0.69 / +0.70 rad/s).  201 knots (the default, needed for the
+  swing) cost about 5x per iteration.  Open: globalization (the merit line search takes
+  short steps far from the solution; a trust region or an augmented-Lagrangian merit is
+  the next thing to try) and the run time of the finite-difference Hessians.
 """
 
 from __future__ import annotations
