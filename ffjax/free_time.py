@@ -7,18 +7,13 @@ necessary conditions add one unknown, ``T``, and one condition: with fixed goals
 autonomous problem, ``H(tf) = L + w + lam^T g = 0`` at the final time.  The shooting
 unknowns become ``z = [lam(t0), nu, T]``.
 
-Its Jacobian needs no extra integration: ``d y(tf) / dT`` is the state-costate right-hand
-side at ``tf`` (the flow from fixed initial values), so one finite-difference sweep over
-``lam(t0)`` (as in :mod:`ffjax.shooting`) plus autodiff of the end conditions gives all of
-it.  ``T`` is kept inside ``bounds``: a solve whose ``T`` ends on a bound does not meet
-``H(tf) = 0`` and is not converged.
+:func:`solve_free_time` solves them as fixed-time solves nested in a secant iteration on
+``T`` (robust, one compilation).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -41,43 +36,39 @@ def end_conditions(problem: ocp.Problem, y_f: Array, nu: Array, tf, time_weight:
     return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu), h[None]])
 
 
-def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, time_weight: float, bounds) -> tuple[Array, Array]:
-    """The free-time shooting residual and its dense Jacobian in ``z = [lam0, nu, T]``."""
-    nx, p = problem.n_state, problem.n_terminal
-    lam0, nu = z[:nx], z[nx : nx + p]
-    tf = jnp.clip(z[-1], bounds[0], bounds[1])
-    at_tf = dataclasses.replace(problem, duration=tf)
-    y_f, dy = shooting.flow_and_sensitivity(at_tf, lam0, steps, difference=True)
-    dy_dt = ocp.extremal_rhs_function(at_tf)(tf, y_f)
-    r = end_conditions(at_tf, y_f, nu, tf, time_weight)
-    j_y, j_nu, j_t = jax.jacfwd(end_conditions, argnums=(1, 2, 3))(at_tf, y_f, nu, tf, time_weight)
-    inside = (z[-1] > bounds[0]) & (z[-1] < bounds[1])
-    col_t = jnp.where(inside, j_y @ dy_dt + j_t, 0.0)
-    return r, jnp.concatenate([j_y @ dy, j_nu, col_t[:, None]], axis=1)
-
-
-@functools.partial(jax.jit, static_argnames=("static", "time_weight", "bounds"))
-def _shoot_free(x0: Array, goals: Array, z0: Array, static: fs._Static, time_weight: float, bounds: tuple):
+@functools.partial(jax.jit, static_argnames=("static", "time_weight"))
+def _conditions(x0: Array, goals: Array, z: Array, durations: Array, static: fs._Static, time_weight: float) -> Array:
+    """The free-time end conditions (``end_conditions``) at ``z = [lam0, nu]`` and ``T``, per pair."""
     config = static.config
 
-    def one(x, g, z):
-        p = static.problem(x, g)
-        fun_and_jac = lambda zz: residual_and_jacobian(p, zz, config.steps, time_weight, bounds)  # noqa: E731
-        return shooting.levenberg_marquardt(None, z, config.root, fun_and_jac)
+    def one(x, g, zz, tf):
+        p = static.problem(x, g, duration=tf)
+        y_f = shooting.integrate_extremal(p, zz[: p.n_state], config.steps)
+        return end_conditions(p, y_f, zz[p.n_state :], tf, time_weight)
 
-    return fs._over_batch(one, x0, goals, z0)
+    return fs._over_batch(one, x0, goals, z, durations)
 
 
 def solve_free_time(system: System, start, goal, *, time_weight: float, time_guess: float = 4.0, bounds=None,
-                    solver: fs.SingleShooting = fs.SingleShooting(), cost=ocp.torque_norm) -> fs.Solution:
+                    solver: fs.SingleShooting = fs.SingleShooting(), cost=ocp.torque_norm,
+                    max_time_iterations: int = 12) -> fs.Solution:
     """Optimal transfer with the time of motion free, cost ``int (L + time_weight) dt``.
 
+    ``T`` is found by the secant method on ``g(T) = H(tf) + w`` where every evaluation is a
+    fixed-time solve warm-started from the previous one (one compilation: the time of
+    motion is per-pair data of the stages).  The first step uses the torque-cost scaling
+    ``c(T) ~ C / T^3`` of rest-to-rest transfers: ``T1 = (3 c(T0) T0^3 / w)^(1/4)``.
+    (A joint Levenberg-Marquardt on ``[lam0, nu, T]``, with ``d y(tf)/dT`` the right-hand
+    side at ``tf``, stalled at T = 3.70 s, residual 5e-3, on the planar2 paper pair with
+    w = 0.01, 30 iterations from T = 4 s; the nested iteration is used instead.)  Each fixed-time solve meets its own conditions to
+    the solver tolerance; the reported ``residual`` is the largest violation of *all* the
+    conditions at the final ``(lam0, nu, T)``, ``H(tf) + w`` included.
+
     Starts from the fixed-time optimum at ``time_guess`` (:func:`ffjax.solve`, which also
-    gives ``cost_straight`` at that time), then solves for ``[lam0, nu, T]`` with
-    ``H(tf) = 0``.  ``bounds``: (T_min, T_max), default (time_guess / 4, 4 time_guess).
-    The returned :class:`~ffjax.solution.Solution` has the optimal time in ``duration``,
-    ``objective = int L dt`` (add ``time_weight * duration`` for ``J``) and the residual of
-    all the conditions including ``H(tf) = 0``."""
+    gives ``cost_straight`` at that time).  ``bounds``: (T_min, T_max), default
+    (time_guess / 4, 4 time_guess); a pair whose ``T`` would leave them is not converged.
+    The returned :class:`~ffjax.solution.Solution` has the optimal time in ``duration``
+    and ``objective = int L dt`` (add ``time_weight * duration`` for ``J``)."""
     if not (np.isfinite(time_weight) and time_weight > 0):
         raise ValueError(f"time_weight must be > 0 (with w = 0 the time of motion has no optimum), got {time_weight}")
     lo, hi = (0.25 * time_guess, 4.0 * time_guess) if bounds is None else (float(bounds[0]), float(bounds[1]))
@@ -86,22 +77,44 @@ def solve_free_time(system: System, start, goal, *, time_weight: float, time_gue
     starts = np.atleast_2d(np.asarray(start, dtype=np.float64))
     goals = np.atleast_2d(np.asarray(goal, dtype=np.float64))
     single = np.asarray(start).ndim == 1
+    b = starts.shape[0]
     fixed = fs.solve(system, starts, goals, time_guess, solver=solver, cost=cost)
-    if not np.all(np.asarray(fixed.converged)):
-        warnings.warn("the fixed-time start did not converge on every pair; those pairs start from their last iterate",
-                      stacklevel=2)
-    x0 = fs.validate_pairs(system, starts, goals, time_guess)
+    x0 = jnp.asarray(fs.validate_pairs(system, starts, goals, time_guess))
+    go = jnp.asarray(goals)
     static = fs._Static(Constant(system), float(time_guess), cost, None, solver)
-    z0 = jnp.concatenate([fixed.unknowns, jnp.full((starts.shape[0], 1), time_guess)], axis=1)
-    root = _shoot_free(jnp.asarray(x0), jnp.asarray(goals), z0, static, float(time_weight), (lo, hi))
-    t_opt = np.asarray(root.z[:, -1])
-    out = dict(z=np.asarray(root.z[:, :-1]), residual=np.asarray(root.residual), result=np.asarray(root.result),
-               iterations=np.asarray(fixed.iterations) + np.asarray(root.iterations),
-               path=np.where(np.asarray(fixed.converged), np.asarray(fixed.path), -1),
-               singular=np.asarray(fixed.reference_singular), cost_straight=fixed.cost_straight,
-               peak_straight=fixed.peak_torque_straight)
-    inside = (t_opt > lo) & (t_opt < hi)
-    out["result"] = np.where(inside, out["result"], shooting.RESULTS.stagnated)
-    sol = fs._record(static, out, jnp.asarray(x0), jnp.asarray(goals), None, jnp.asarray(np.clip(t_opt, lo, hi)),
-                     paper_reference=False)
+    w = float(time_weight)
+    alive = np.asarray(fixed.converged).copy()
+    z = np.asarray(fixed.unknowns).copy()
+    iterations = np.asarray(fixed.iterations).copy()
+    t_prev = np.full(b, float(time_guess))
+    g_prev = np.asarray(_conditions(x0, go, jnp.asarray(z), jnp.asarray(t_prev), static, w))[:, -1]
+    c0 = np.asarray(fixed.objective)
+    t_now = np.clip((3.0 * np.maximum(c0, 1e-300) * t_prev**3 / w) ** 0.25, lo, hi)
+    t_now = np.where(np.isfinite(t_now), t_now, t_prev)
+    g_now = g_prev
+    for _ in range(max_time_iterations):
+        root = fs._shoot(x0, go, jnp.asarray(z), static, None, jnp.asarray(t_now))
+        good = np.asarray(root.result) == shooting.RESULTS.successful
+        iterations += np.where(alive, np.asarray(root.iterations), 0)
+        alive &= good
+        z = np.where(alive[:, None], np.asarray(root.z), z)
+        g_now = np.asarray(_conditions(x0, go, jnp.asarray(z), jnp.asarray(t_now), static, w))[:, -1]
+        if np.all(~alive | (np.abs(g_now) <= solver.root.tol)):
+            break
+        slope = (g_now - g_prev) / np.where(t_now != t_prev, t_now - t_prev, np.inf)
+        step = np.where((slope != 0) & np.isfinite(slope), -g_now / slope, 0.0)
+        t_prev, g_prev = t_now, g_now
+        # Secant step, at most half the current time either way, then inside the bounds.
+        t_now = np.where(alive & (np.abs(g_now) > solver.root.tol),
+                         np.clip(t_now + np.clip(step, -0.5 * t_now, 0.5 * t_now), lo, hi), t_now)
+    r = np.asarray(_conditions(x0, go, jnp.asarray(z), jnp.asarray(t_now), static, w))
+    residual = np.max(np.abs(r), axis=1)
+    inside = (t_now > lo) & (t_now < hi)
+    result = np.where(~alive, shooting.RESULTS.nonfinite,
+                      np.where(inside & (residual <= solver.root.tol), shooting.RESULTS.successful,
+                               shooting.RESULTS.max_steps_reached))
+    out = dict(z=z, residual=np.where(np.isfinite(residual), residual, np.inf), result=result, iterations=iterations,
+               path=np.where(alive, np.asarray(fixed.path), -1), singular=np.asarray(fixed.reference_singular),
+               cost_straight=fixed.cost_straight, peak_straight=fixed.peak_torque_straight)
+    sol = fs._record(static, out, x0, go, None, jnp.asarray(t_now), paper_reference=False)
     return jax.tree.map(lambda a: a[0], sol) if single else sol

@@ -64,6 +64,13 @@ class SingleShooting:
     check_tol: float = 1e-6  # m and m/s
     robust: bool = True  # continuation for singular or failed lanes
     continuation_steps: int = 3
+    # Pairs shot side by side.  None: the whole batch in one vmap, where every lane runs
+    # until the slowest stops (right on a GPU, whose lanes are nearly free).  k: groups of
+    # k pairs in sequence (lax.map), so a slow pair holds only its own group.  "auto": 1 on
+    # a CPU, None otherwise.  Measured (benchmarks/group_bench.py, 32 planar2 pairs, 2-core
+    # CPU): one vmap 57.3 s run / 86 s compile, groups of 1 12.6 s / 38 s, groups of 4
+    # 47.6 s / 16 s; the same 21 pairs converged with the same iteration counts.
+    shoot_group: int | None | str = "auto"
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
 
@@ -206,7 +213,18 @@ def _shoot(x0: Array, goals: Array, z0: Array, static: _Static, goal_velocities:
     def one(x, g, z, gv, duration):
         return shooting.solve_shooting(static.problem(x, g, gv, duration), z, config.steps, config.root)
 
-    return _over_batch(one, x0, goals, z0, goal_velocities, durations)
+    return _in_groups(one, config.shoot_group, x0, goals, z0, goal_velocities, durations)
+
+
+def _in_groups(one, group: int | None, *args):
+    """:func:`_over_batch`, or groups of ``group`` pairs in sequence (``lax.map``)."""
+    if group == "auto":
+        group = 1 if jax.default_backend() == "cpu" else None
+    if group is None or jax.tree.leaves(args)[0].shape[0] <= group:
+        return _over_batch(one, *args)
+    if group == 1:
+        return jax.lax.map(lambda a: one(*a), args)
+    return jax.lax.map(lambda a: one(*a), args, batch_size=group)
 
 
 def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int):

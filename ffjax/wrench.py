@@ -34,7 +34,8 @@ class ThrusterBurn:
     """A constant force and torque between ``t_on`` and ``t_off``, switched on and off over
     ``ramp`` seconds by a C^3 smoothstep ``35 s^4 - 84 s^5 + 70 s^6 - 20 s^7`` so that RK4
     keeps its fourth order (a raised-cosine edge, only C^1, left 1e-5 N s errors in the
-    momentum at 100 steps).  ``ramp = 0`` is a hard switch: then put the switch times on
+    momentum at 100 steps over 4 s).  An edge should span several integration steps
+    (0.2 s edges at 0.04 s steps: 3e-6 N s inside the edge; 0.5 s edges: below 1e-6).  ``ramp = 0`` is a hard switch: then put the switch times on
     the integration grid."""
 
     force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N

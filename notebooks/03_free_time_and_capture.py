@@ -81,12 +81,12 @@ fig.savefig(os.path.join(OUT, "03_free_time.png"), dpi=120)
 # %% [markdown]
 # ## 2. Non-zero momentum and a thruster burn
 # The satellite starts with 2 cm/s along x and 0.02 rad/s about z; a 0.5 N burn along y
-# acts from 1 s to 3 s with 0.2 s smooth edges.
+# acts from 1 s to 3 s with 0.5 s smooth edges.
 
 # %%
 v0 = np.zeros(system.n_q)
 v0[[0, 2]] = [0.02, 0.02]
-burn = wrench.ThrusterBurn(force=(0.0, 0.5, 0.0), t_on=1.0, t_off=3.0, ramp=0.2)
+burn = wrench.ThrusterBurn(force=(0.0, 0.5, 0.0), t_on=1.0, t_off=3.0, ramp=0.5)
 sol = ffjax.solve(system, start, goal, 4.0, solver=solver, initial_velocity=v0, wrench=burn)
 rec = sol.to_dicts()[0]
 print({k: rec[k] for k in ("converged", "path", "residual", "iterations", "cost_optimal", "openloop_position_error")})

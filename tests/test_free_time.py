@@ -29,13 +29,15 @@ def test_free_time_converges_with_zero_final_hamiltonian(free):
 
 def test_free_time_is_the_minimum_of_a_fixed_time_scan(free):
     t_star = float(free.duration)
-    grid = t_star * np.array([0.9, 0.95, 1.0, 1.05, 1.1])
+    # J(T) ~ C / T^3 + w T is skewed: a parabola through +-10 % put its vertex 0.7 % off,
+    # through +-3 % the bias is below 0.1 %.
+    grid = t_star * np.array([0.97, 0.985, 1.0, 1.015, 1.03])
     scan = fs.solve(SYSTEM, np.tile(START, (5, 1)), np.tile(GOAL, (5, 1)), grid, solver=CONFIG)
     assert np.all(np.asarray(scan.converged))
     j = np.asarray(scan.cost_optimal) + WEIGHT * grid
     assert np.argmin(j) == 2
     a, b, c = np.polyfit(grid, j, 2)
-    assert -b / (2 * a) == pytest.approx(t_star, rel=2e-3)
+    assert -b / (2 * a) == pytest.approx(t_star, rel=1e-3)
     # The fixed-time solve at T* has the free-time solution's cost.
     assert float(scan.cost_optimal[2]) == pytest.approx(float(free.cost_optimal), rel=1e-7)
 
