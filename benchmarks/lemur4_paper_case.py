@@ -14,7 +14,6 @@ Compilation is timed apart from execution (``lower().compile()``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -28,12 +27,12 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ffjax  # noqa: E402
-from ffjax import direct, openloop, shooting  # noqa: E402
+from ffjax import direct, shooting  # noqa: E402
+from ffjax import solution as fs  # noqa: E402
 from ffjax import ocp  # noqa: E402
 from ffjax.guess import linear_adjoint_guess  # noqa: E402
 from ffjax.ik import initial_state  # noqa: E402
-from ffjax.integrate import rk4  # noqa: E402
-from ffjax.kinematics import end_effector_position, end_effector_velocity  # noqa: E402
+from ffjax.kinematics import end_effector_position  # noqa: E402
 from ffjax.reference import straight_line  # noqa: E402
 from ffjax.solution import make_problem  # noqa: E402
 
@@ -56,30 +55,9 @@ def timed_run(compiled, *args):
 
 def extremal_check(problem: ocp.Problem, z: jax.Array, steps: int):
     """Cost, trajectory and open-loop replay (twice the steps) of the extremal from ``z``,
-    as ``solution._finalize`` computes them."""
-    nx = problem.n_state
-    sys = problem.system
-    rhs_e = ocp.extremal_rhs_function(problem)
-
-    def rhs(t, y):
-        yy = y[:-1]
-        u = ocp.optimal_control(problem, yy[:nx], yy[nx:], t)
-        return jnp.concatenate([rhs_e(t, yy), problem.cost(yy[:nx], u, t, sys)[None]])
-
-    ys = rk4(rhs, jnp.concatenate([problem.x0, z[:nx], jnp.zeros(1)]), 0.0, problem.duration, steps, save=True)
-    t = jnp.linspace(0.0, problem.duration, steps + 1)
-    x, lam = ys[:, :nx], ys[:, nx:-1]
-
-    def control_and_rate(xx, ll, tt):
-        yd = rhs_e(tt, jnp.concatenate([xx, ll]))
-        return jax.jvp(lambda a, b, c: ocp.optimal_control(problem, a, b, c), (xx, ll, tt), (yd[:nx], yd[nx:], jnp.ones_like(tt)))
-
-    u, udot = jax.vmap(control_and_rate)(x, lam, t)
-    x_ol = openloop.replay(problem, t, u, udot, 2 * steps)
-    nq = sys.n_q
-    pos = jnp.linalg.norm(end_effector_position(sys, x_ol[:nq]) - problem.goal)
-    vel = jnp.linalg.norm(end_effector_velocity(sys, x_ol[:nq], x_ol[nq:]) - problem.goal_velocity)
-    return ys[-1, -1], pos, vel, t, x, u
+    by ``solution.extremal_record`` (what ``ffjax.solve`` reports)."""
+    _, cost, _, pos, vel, traj = fs.extremal_record(problem, z[: problem.n_state], steps, 2)
+    return cost, pos, vel, traj.t, jnp.concatenate([traj.q, traj.qd], axis=1), traj.u
 
 
 def swing(t, x, nq_base=6):

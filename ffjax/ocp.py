@@ -67,7 +67,7 @@ class Problem:
     cost_is_quadratic: bool | None = field(metadata=dict(static=True), default=None)
     wrench: Callable = field(metadata=dict(static=True), default=no_wrench)
     terminal: tuple = field(metadata=dict(static=True), default=("position", "velocity"))
-    control_newton_steps: int = field(metadata=dict(static=True), default=8)
+    control_newton_steps: int = field(metadata=dict(static=True), default=12)
 
     @property
     def n_state(self) -> int:

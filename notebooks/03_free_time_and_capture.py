@@ -63,13 +63,15 @@ for w in weights:
 fig, ax = plt.subplots(figsize=(6, 4))
 for w, sol in free.items():
     t_star = float(sol.duration)
-    grid = t_star * np.linspace(0.85, 1.15, 5 if QUICK else 13)
+    # +-3 %: J(T) ~ C / T^3 + w T is skewed, a parabola through +-15 % puts its vertex 1.3 % off.
+    grid = t_star * np.linspace(0.97, 1.03, 5 if QUICK else 13)
     scan = ffjax.solve(system, np.tile(start, (grid.size, 1)), np.tile(goal, (grid.size, 1)), grid, solver=solver)
     assert np.all(np.asarray(scan.converged))
     j = np.asarray(scan.cost_optimal) + w * grid
     a, b, c = np.polyfit(grid, j, 2)
-    print(f"w={w:g}: scan minimum (parabola) at T={-b / (2 * a):.5f} s, J={c - b * b / (4 * a):.8g}; "
-          f"free-time T*={t_star:.5f} s")
+    k = int(np.argmin(j))
+    print(f"w={w:g}: scan: smallest J={j[k]:.10g} at T={grid[k]:.5f} s, parabola vertex T={-b / (2 * a):.5f} s; "
+          f"free time: T*={t_star:.5f} s, J={float(sol.objective) + w * t_star:.10g}")
     ax.plot(grid, j, "o-", label=f"fixed-T scan, w={w:g}")
     ax.axvline(t_star, ls="--", color=ax.lines[-1].get_color())
 ax.set_xlabel("T [s]")
@@ -94,8 +96,10 @@ assert rec["converged"]
 
 tr = sol.trajectory
 lin = np.array([np.asarray(dynamics.momentum(system, q, qd)[0]) for q, qd in zip(tr.q, tr.qd)])
-force = np.array([np.asarray(burn(t, np.zeros(2 * system.n_q), system)[0]) for t in np.asarray(tr.t)])
-impulse = np.concatenate([[np.zeros(3)], np.cumsum(0.5 * (force[1:] + force[:-1]) * np.diff(np.asarray(tr.t))[:, None], axis=0)])
+t = np.asarray(tr.t)
+fine = np.linspace(0.0, t[-1], 100 * (t.size - 1) + 1)  # the burn's edges need a finer grid than the solver's
+force = np.asarray(burn.level(fine))[:, None] * np.asarray(burn.force)
+impulse = np.concatenate([[np.zeros(3)], np.cumsum(0.5 * (force[1:] + force[:-1]) * np.diff(fine)[:, None], axis=0)])[::100]
 print("max |P(t) - P(0) - int F dt| =", np.abs(lin - lin[0] - impulse).max(), "N s")
 
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))

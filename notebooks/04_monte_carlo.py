@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 
 import ffjax  # noqa: E402
 from ffjax.multistart import solve_multistart  # noqa: E402
-from ffjax.study import run_study  # noqa: E402
+from ffjax.study import random_pairs, run_study  # noqa: E402
 
 QUICK = os.environ.get("FFJAX_NOTEBOOK_QUICK") == "1"
 OUT = os.environ.get("FFJAX_NOTEBOOK_OUT", "notebook_output")
@@ -63,19 +63,22 @@ fig.tight_layout()
 fig.savefig(os.path.join(OUT, "04_reductions.png"), dpi=120)
 
 # %% [markdown]
-# ## Multi-start
-# Every pair is solved again from perturbed costates (relative spread 0.3); the table
-# counts the pairs where a cheaper extremal turned up.
+# ## Multi-start over the paper's 30-pair study
+# Every pair of the 30-pair study (seed 0, the README's main command) is solved again
+# from 8 perturbed costate guesses (relative spread 0.3); a pair counts as improved when a
+# start converged to an extremal cheaper than the default one by more than 1e-6.
 
 # %%
-# Quick: 4 pairs x 1 start, the batch size of the solver tests (their compiled programs are reused).
-regular = rows[:4] if QUICK else [r for r in rows if r["reference"] == "ok"][:30]
-starts = np.array([[float(r["start_x"]), float(r["start_y"])] for r in regular])
-goals = np.array([[float(r["goal_x"]), float(r["goal_y"])] for r in regular])
-solver = ffjax.SingleShooting(steps=100, reference_steps=50) if QUICK else ffjax.SingleShooting()
-ms = solve_multistart(ffjax.planar2(), starts, goals, 4.0, n_starts=1 if QUICK else 8, spread=0.3, seed=0, solver=solver)
-gain = 1.0 - ms.best_cost / ms.default_cost
-print(f"{len(regular)} pairs, {int(ms.improved.sum())} with a cheaper extremal; "
-      f"distinct extremals per pair: {ms.n_extremals.tolist()}; best gains: {np.round(gain[ms.improved], 4).tolist()}")
+if QUICK:  # 4 pairs x 1 start: the batch size of the solver tests (their compiled programs are reused)
+    pairs = np.array([[float(r[c]) for c in ("start_x", "start_y", "goal_x", "goal_y")] for r in rows[:4]])
+    solver, n_starts = ffjax.SingleShooting(steps=100, reference_steps=50), 1
+else:
+    pairs, solver, n_starts = random_pairs("planar2", 30, 0), ffjax.SingleShooting(), 8
+ms = solve_multistart(ffjax.planar2(), pairs[:, :2], pairs[:, 2:], 4.0, n_starts=n_starts, spread=0.3, seed=0,
+                      solver=solver)
 ok = np.isfinite(ms.default_cost)
+gain = 1.0 - ms.best_cost / ms.default_cost
+print(f"{len(pairs)} pairs, {int(ok.sum())} with a converged default extremal, {int(ms.improved.sum())} improved by "
+      f"a perturbed start; converged starts per pair: {ms.n_converged_starts.tolist()}; distinct extremals per pair: "
+      f"{ms.n_extremals.tolist()}; gains where improved: {np.round(gain[ms.improved], 4).tolist()}")
 assert np.all(ms.best_cost[ok] <= ms.default_cost[ok])
