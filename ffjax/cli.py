@@ -14,12 +14,15 @@ def _enable_x64():
     jax.config.update("jax_enable_x64", True)
 
 
-def _common(p: argparse.ArgumentParser, pair: bool = True) -> None:
+def _common(p: argparse.ArgumentParser, pair: bool = True, free_time: bool = False) -> None:
     p.add_argument("--system", required=True, help="preset name: planar2 or lemur4")
     if pair:
         p.add_argument("--start", type=float, nargs="+", required=True, help="end-effector start point (m)")
         p.add_argument("--goal", type=float, nargs="+", required=True, help="end-effector goal point (m)")
-    p.add_argument("--time", type=float, default=4.0, help="time of motion T (s)")
+    if free_time:
+        p.add_argument("--time", type=_time_arg, default=4.0, help="time of motion T (s), or 'free' (with --time-weight)")
+    else:
+        p.add_argument("--time", type=float, default=4.0, help="time of motion T (s)")
 
 
 def _print_json(obj) -> None:
@@ -131,11 +134,7 @@ def main(argv=None) -> int:
     p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("solve", help="optimal trajectory of one pair")
-    _common(p)
-    p.set_defaults(time=4.0)
-    for action in p._actions:
-        if action.dest == "time":
-            action.type, action.help = _time_arg, "time of motion T (s), or 'free' (with --time-weight)"
+    _common(p, free_time=True)
     p.add_argument("--time-weight", type=float, default=None, help="free time: price W of a second, cost int (L + W) dt")
     p.add_argument("--time-guess", type=float, default=4.0, help="free time: the first guess of T (s)")
     p.add_argument("--cost", default="torque", choices=sorted(BUILTIN),

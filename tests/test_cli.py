@@ -30,6 +30,13 @@ def test_cli_reports_bad_input_clearly():
     assert "start point [3.0, 0.0] is unreachable" in out.stderr
     out = run_cli("solve", "--system", "nope", "--start", "0.5", "0.3", "--goal", "0.8", "0.6", "--json")
     assert out.returncode == 2 and "unknown system 'nope'" in out.stderr
+    pair = ("--system", "planar2", "--start", "0.5", "0.3", "--goal", "0.8", "0.6")
+    out = run_cli("solve", *pair, "--time", "free", "--json")
+    assert out.returncode == 2 and "--time free needs --time-weight" in out.stderr
+    out = run_cli("solve", *pair, "--time", "4", "--time-weight", "0.01", "--json")
+    assert out.returncode == 2 and "--time-weight goes with --time free" in out.stderr
+    out = run_cli("solve", *pair, "--cost", "nope", "--json")
+    assert out.returncode == 2 and "invalid choice: 'nope'" in out.stderr
 
 
 def test_random_pairs_lie_in_the_paper_rectangle_and_are_seeded():
