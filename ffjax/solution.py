@@ -510,6 +510,10 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
         if np.all(regular):
             break
         alpha0 = np.where(regular, alpha0, 0.5 * alpha0)
+    # The padding lanes start from NaN: their root finds end at once (result "nonfinite"),
+    # which matters when pairs are shot in sequence (shoot_group) rather than side by side.
+    z = np.array(z)
+    z[k:] = np.nan
     total_it = np.zeros(b, np.int64)
     ok = regular.copy()
     root = None
