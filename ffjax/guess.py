@@ -38,6 +38,13 @@ def linear_adjoint_guess(problem: ocp.Problem, t: Array, x: Array, u: Array) -> 
 
     Samples must be sorted in time; repeated times (a torque jump) are allowed.  The
     backward integration is Heun's method on the sample grid."""
+    lam, nu = linear_adjoint_costates(problem, t, x, u)
+    return jnp.concatenate([lam[0], nu])
+
+
+def linear_adjoint_costates(problem: ocp.Problem, t: Array, x: Array, u: Array) -> tuple[Array, Array]:
+    """The linear-adjoint costates at every sample (K, 2 n_q) and the fitted ``nu``: the
+    guess of multiple shooting (:func:`ffjax.multiple_shooting.node_guess`)."""
     bare = ocp.lane_free(problem)  # scalarized with the system folded in, when concrete
     jac_g, dl_dx = jax.vmap(fold(_linearization, bare))(x, u, t)
     # Columns: nu_1..nu_p (homogeneous) and one affine column with forcing -dL/dx.
@@ -71,5 +78,4 @@ def linear_adjoint_guess(problem: ocp.Problem, t: Array, x: Array, u: Array) -> 
     a = (sw[:, :, None] * gk).reshape(-1, problem.n_terminal)
     b = (sw * (u - uc)).reshape(-1)
     nu = jnp.linalg.lstsq(a, b)[0]
-    lam0 = phis[0][:, :-1] @ nu + phis[0][:, -1]
-    return jnp.concatenate([lam0, nu])
+    return phis[:, :, :-1] @ nu + phis[:, :, -1], nu

@@ -227,11 +227,16 @@ def _in_groups(one, group: int | None, *args):
     return jax.lax.map(lambda a: one(*a), args, batch_size=group)
 
 
-def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int):
+def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, y_nodes: Array | None = None):
     """The extremal from ``[x0, lam0]`` on ``steps`` RK4 steps: ``(objective, cost, peak |u|,
     open-loop position error, open-loop velocity error, trajectory)``.  ``objective`` is the
     integral of the problem's running cost, ``cost`` that of ``u^T u / 2`` (spec §2), both
-    integrated with the extremal; the open-loop replay runs at ``steps * check_refine``."""
+    integrated with the extremal; the open-loop replay runs at ``steps * check_refine``.
+
+    ``y_nodes`` (K, 2 n_x): a multiple-shooting solution's states and costates at its K
+    uniform segment starts (:mod:`ffjax.multiple_shooting`); each segment is integrated
+    from its own node (``steps / K`` steps), ``lam0`` is then unused.  The open-loop replay
+    still runs the whole motion from ``x0``, so continuity is checked independently."""
     sys, nx = p.system, p.n_state
     rhs_extremal = ocp.extremal_rhs_function(p)
 
@@ -241,7 +246,14 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int):
         running = jnp.stack([p.cost(yy[:nx], u, t, sys), ocp.torque_norm(yy[:nx], u, t, sys)])
         return jnp.concatenate([rhs_extremal(t, yy), running])
 
-    ys = rk4(rhs, jnp.concatenate([p.x0, lam0, jnp.zeros(2)]), 0.0, p.duration, steps, save=True)
+    if y_nodes is None:
+        y_nodes = jnp.concatenate([p.x0, lam0])[None]
+    k = y_nodes.shape[0]
+    tn = jnp.linspace(0.0, p.duration, k + 1)
+    start = jnp.concatenate([y_nodes, jnp.zeros((k, 2), y_nodes.dtype)], axis=1)
+    seg = jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, steps // k, save=True))(start, tn[:-1], tn[1:])
+    running = jnp.sum(seg[:, -1, -2:], axis=0)
+    ys = jnp.concatenate([seg[:, :-1].reshape(k * (steps // k), -1), seg[-1, -1:]], axis=0)
     t = jnp.linspace(0.0, p.duration, steps + 1)
     x, lam = ys[:, :nx], ys[:, nx:-2]
 
@@ -259,7 +271,7 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int):
         ee_position=jax.vmap(lambda qq: end_effector_position(sys, qq))(x[:, :nq]),
         ee_velocity=jax.vmap(lambda qq, vv: end_effector_velocity(sys, qq, vv))(x[:, :nq], x[:, nq:]),
     )
-    return ys[-1, -2], ys[-1, -1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
+    return running[0], running[1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
 
 
 @functools.partial(jax.jit, static_argnames=("static",))

@@ -1,0 +1,153 @@
+"""Multiple shooting for the PMP boundary value problem: the robust mode for sensitive extremals.
+
+Single shooting integrates the state-costate system (eq 31) over the whole of ``[0, tf]``
+from ``[x0, lam(t0)]``; where the extremal is unstable in both directions (lemur4: the
+fast opposite theta1/theta3 swing of spec §6) a small error in ``lam(t0)`` grows by many
+orders of magnitude before ``tf`` and Newton's model is useless far from the root.
+Multiple shooting cuts ``[0, tf]`` at ``K`` uniform nodes ``t_k`` and makes the state and
+costate at every inner node unknowns:
+
+    Z = [lam_0, y_1, ..., y_{K-1}, nu]          y_k = [x(t_k), lam(t_k)]  (2 n_x each)
+
+    R(Z) = [phi_0(y_0) - y_1, ..., phi_{K-2}(y_{K-2}) - y_{K-1},
+            psi(x_K), lam_K - (d psi/dx)^T nu]   with y_0 = [x0, lam_0], y_K = phi_{K-1}(y_{K-1})
+
+where ``phi_k`` is the RK4 flow of eq 31 over segment ``k`` (``steps / K`` steps, so the
+discretization is the single-shooting one and a solution of either is one of the other).
+The square system has ``(K - 1) 2 n_x + n_x + n_psi`` unknowns.  Its Jacobian is block
+bidiagonal: the ``K`` segment sensitivities ``d phi_k / d y_k`` come from one vmapped
+integration of ``K (2 n_x + 1)`` short lanes (forward differences, as single shooting, or
+forward-mode autodiff) and are assembled densely (a few hundred unknowns), and the root
+finder is the same Levenberg-Marquardt as single shooting
+(:func:`ffjax.shooting.levenberg_marquardt`).  The boundary and transversality
+conditions are those of ``ocp`` (autodiff), unchanged.
+
+The guess is a sampled trajectory of states and costates (:func:`node_guess`), e.g. a
+direct transcription's states and NLP multipliers (spec §6), or a neighbouring extremal.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ffjax import ocp
+from ffjax.integrate import rk4
+from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, value_and_jacobian
+
+Array = jax.Array
+
+__all__ = ["node_times", "node_guess", "unknowns_to_nodes", "multiple_shooting_residual", "residual_and_jacobian",
+           "solve_multiple_shooting", "single_shooting_unknowns"]
+
+
+def _check_segments(steps: int, segments: int) -> int:
+    if not (isinstance(segments, int) and segments >= 1):
+        raise ValueError(f"segments must be an integer >= 1, got {segments!r}")
+    if steps % segments:
+        raise ValueError(f"steps ({steps}) must be a multiple of segments ({segments}): the RK4 grid is shared")
+    return steps // segments
+
+
+def node_times(problem: ocp.Problem, segments: int) -> Array:
+    """``t_0 = 0 < ... < t_K = tf`` (K + 1,)."""
+    return jnp.linspace(0.0, problem.duration, segments + 1)
+
+
+def unknowns_to_nodes(problem: ocp.Problem, z: Array, segments: int) -> tuple[Array, Array]:
+    """``(y_0..y_{K-1}`` (K, 2 n_x), ``nu``) from the unknowns ``Z``."""
+    nx = problem.n_state
+    ny = 2 * nx
+    y0 = jnp.concatenate([problem.x0, z[:nx]])
+    inner = z[nx : nx + (segments - 1) * ny].reshape(segments - 1, ny)
+    return jnp.concatenate([y0[None], inner]), z[nx + (segments - 1) * ny :]
+
+
+def node_guess(problem: ocp.Problem, t: Array, x: Array, lam: Array, nu: Array, segments: int) -> Array:
+    """Unknowns ``Z`` from samples of a trajectory: states ``x`` (S, n_x) and costates ``lam``
+    (S, n_x) at the sorted times ``t`` (S,), linearly interpolated to the nodes."""
+    tn = node_times(problem, segments)[:-1]
+    interp = jax.vmap(lambda col: jnp.interp(tn, t, col), in_axes=1, out_axes=1)
+    y = jnp.concatenate([interp(x), interp(lam)], axis=1)
+    return jnp.concatenate([y[0, problem.n_state :], y[1:].ravel(), nu])
+
+
+def _flows(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int) -> Array:
+    """``phi_k(y_k)`` for every segment (K, 2 n_x), one vmapped integration."""
+    tn = node_times(problem, segments)
+    rhs = ocp.extremal_rhs_function(problem)
+    per = steps // segments
+    return jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, per))(y_nodes, tn[:-1], tn[1:])
+
+
+def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int, difference: bool):
+    """``phi_k(y_k)`` (K, 2 n_x) and ``d phi_k / d y_k`` (K, 2 n_x, 2 n_x)."""
+    tn = node_times(problem, segments)
+    rhs = ocp.extremal_rhs_function(problem)
+    per = steps // segments
+
+    def flow(y, a, b):
+        return rk4(rhs, y, a, b, per)
+
+    if not difference:
+        return jax.vmap(lambda y, a, b: value_and_jacobian(lambda yy: flow(yy, a, b), y))(y_nodes, tn[:-1], tn[1:])
+    ny = y_nodes.shape[1]
+    eps = 1e-7 * jnp.maximum(1.0, jnp.abs(y_nodes))  # (K, ny)
+    dirs = jnp.concatenate([jnp.zeros((segments, 1, ny), y_nodes.dtype), jax.vmap(jnp.diag)(eps)], axis=1)
+    ys = jax.vmap(lambda y, d, a, b: jax.vmap(lambda dd: flow(y + dd, a, b))(d))(y_nodes, dirs, tn[:-1], tn[1:])
+    phi = ys[:, 0]
+    sens = jnp.swapaxes(ys[:, 1:] - phi[:, None], 1, 2) / eps[:, None, :]
+    return phi, sens
+
+
+def _terminal(problem: ocp.Problem, y_end: Array, nu: Array) -> Array:
+    nx = problem.n_state
+    x_f, lam_f = y_end[:nx], y_end[nx:]
+    return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
+
+
+def multiple_shooting_residual(problem: ocp.Problem, z: Array, segments: int, steps: int) -> Array:
+    """``R(Z)``: continuity at the inner nodes, then psi and transversality at ``tf``."""
+    y_nodes, nu = unknowns_to_nodes(problem, z, segments)
+    phi = _flows(problem, y_nodes, segments, steps)
+    return jnp.concatenate([(phi[:-1] - y_nodes[1:]).ravel(), _terminal(problem, phi[-1], nu)])
+
+
+def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: int, difference: bool = True):
+    """``R(Z)`` and its dense Jacobian assembled from the segment sensitivities."""
+    nx = problem.n_state
+    ny = 2 * nx
+    y_nodes, nu = unknowns_to_nodes(problem, z, segments)
+    phi, sens = _flows_and_sensitivities(problem, y_nodes, segments, steps, difference)
+    n_nu = nu.shape[0]
+    term, dterm = value_and_jacobian(lambda a: _terminal(problem, a[:ny], a[ny:]), jnp.concatenate([phi[-1], nu]))
+    dterm_dy, dterm_dnu = dterm[:, :ny], dterm[:, ny:]
+    rows = (segments - 1) * ny + term.shape[0]
+    # Columns over the extended unknowns [y_0 .. y_{K-1}, nu]; the fixed x0 columns are dropped below.
+    jac = jnp.zeros((rows, segments * ny + n_nu), z.dtype)
+    eye = jnp.eye(ny, dtype=z.dtype)
+    for k in range(segments - 1):
+        jac = jac.at[k * ny : (k + 1) * ny, k * ny : (k + 1) * ny].set(sens[k])
+        jac = jac.at[k * ny : (k + 1) * ny, (k + 1) * ny : (k + 2) * ny].set(-eye)
+    r0 = (segments - 1) * ny
+    jac = jac.at[r0:, (segments - 1) * ny : segments * ny].set(dterm_dy @ sens[-1])
+    jac = jac.at[r0:, segments * ny :].set(dterm_dnu)
+    r = jnp.concatenate([(phi[:-1] - y_nodes[1:]).ravel(), term])
+    return r, jac[:, nx:]
+
+
+def solve_multiple_shooting(problem: ocp.Problem, z0: Array, segments: int, steps: int,
+                            solver: LevenbergMarquardt = LevenbergMarquardt(initial_damping=1e-6, line_search=False)
+                            ) -> RootResult:
+    """Multiple shooting on ``segments`` segments of ``steps / segments`` RK4 steps each,
+    from the unknowns ``z0`` (:func:`node_guess`).  The root's ``residual`` is the max over
+    continuity, terminal and transversality conditions."""
+    _check_segments(steps, segments)
+    return levenberg_marquardt(lambda z: multiple_shooting_residual(problem, z, segments, steps), z0, solver,
+                               lambda z: residual_and_jacobian(problem, z, segments, steps, solver.difference_jacobian))
+
+
+def single_shooting_unknowns(problem: ocp.Problem, z: Array, segments: int) -> Array:
+    """``[lam(t0), nu]`` of a multiple-shooting solution (the argument of single shooting)."""
+    _, nu = unknowns_to_nodes(problem, z, segments)
+    return jnp.concatenate([z[: problem.n_state], nu])

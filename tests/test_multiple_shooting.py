@@ -1,0 +1,75 @@
+"""Multiple shooting solves the same discrete boundary value problem as single shooting."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ffjax import multiple_shooting as ms
+from ffjax import shooting
+from ffjax import solution as fs
+from ffjax.system import planar2
+
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("multiple_shooting")
+
+SYSTEM = planar2()
+START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
+STEPS, SEGMENTS = 100, 10
+
+
+@pytest.fixture(scope="module")
+def extremal():
+    sol = fs.solve(SYSTEM, START, GOAL, 4.0, solver=fs.SingleShooting(steps=STEPS, reference_steps=50))
+    assert bool(sol.converged)
+    x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]
+    p = fs.make_problem(SYSTEM, jnp.asarray(x0), jnp.asarray(GOAL), 4.0)
+    z = jnp.asarray(sol.unknowns)
+    ys = jax.jit(lambda lam0: shooting.integrate_extremal(p, lam0, STEPS, save=True))(z[: p.n_state])
+    t = jnp.linspace(0.0, 4.0, STEPS + 1)
+    nx = p.n_state
+    z_nodes = ms.node_guess(p, t, ys[:, :nx], ys[:, nx:], z[nx:], SEGMENTS)
+    return p, sol, z, z_nodes
+
+
+def test_one_segment_is_single_shooting(extremal):
+    p, _, z, _ = extremal
+    r1, j1 = jax.jit(lambda zz: ms.residual_and_jacobian(p, zz, 1, STEPS))(z)
+    r2, j2 = jax.jit(lambda zz: shooting.residual_and_jacobian(p, zz, STEPS, True))(z)
+    np.testing.assert_allclose(r1, r2, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(j1, j2, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(j2))))
+
+
+def test_jacobian_matches_forward_mode(extremal):
+    p, _, _, zn = extremal
+    _, j_fd = jax.jit(lambda zz: ms.residual_and_jacobian(p, zz, SEGMENTS, STEPS, True))(zn)
+    j_ad = jax.jit(jax.jacfwd(lambda zz: ms.multiple_shooting_residual(p, zz, SEGMENTS, STEPS)))(zn)
+    _, j_ex = jax.jit(lambda zz: ms.residual_and_jacobian(p, zz, SEGMENTS, STEPS, False))(zn)
+    scale = float(jnp.max(jnp.abs(j_ad)))
+    assert float(jnp.max(jnp.abs(j_fd - j_ad))) <= 1e-5 * scale
+    assert float(jnp.max(jnp.abs(j_ex - j_ad))) <= 1e-12 * scale
+
+
+def test_converges_to_the_single_shooting_extremal(extremal):
+    p, sol, z, zn = extremal
+    # The single-shooting extremal sampled at the nodes is a root.
+    r = jax.jit(lambda zz: ms.multiple_shooting_residual(p, zz, SEGMENTS, STEPS))(zn)
+    assert float(jnp.max(jnp.abs(r))) <= 1e-9
+    # From nodes perturbed by 30 % it converges back to it.
+    rng = np.random.default_rng(0)
+    z0 = zn * (1.0 + 0.3 * rng.normal(size=zn.shape))
+    root = jax.jit(lambda zz: ms.solve_multiple_shooting(p, zz, SEGMENTS, STEPS))(z0)
+    assert int(root.result) == shooting.RESULTS.successful and float(root.residual) <= 1e-9
+    np.testing.assert_allclose(ms.single_shooting_unknowns(p, root.z, SEGMENTS), z, rtol=0, atol=1e-6)
+    nodes, _ = ms.unknowns_to_nodes(p, root.z, SEGMENTS)
+    _, cost, _, pos, vel, _ = jax.jit(lambda y: fs.extremal_record(p, None, STEPS, 2, y))(nodes)
+    # Both are roots to 1e-9 (unknowns within 1e-6): the costs agree far below the 100-step
+    # discretization error of 3.4e-8 (relative, README step refinement).
+    assert abs(float(cost) - float(sol.cost_optimal)) <= 1e-8 * float(sol.cost_optimal)
+    assert float(pos) <= 1e-6 and float(vel) <= 1e-6
+
+
+def test_bad_segments_are_refused(extremal):
+    p, _, _, zn = extremal
+    with pytest.raises(ValueError, match="multiple of segments"):
+        ms.solve_multiple_shooting(p, zn, 7, STEPS)  # 100 steps, 7 segments
