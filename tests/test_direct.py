@@ -13,6 +13,9 @@ from ffjax import direct, ocp, shooting
 from ffjax.ik import initial_state
 from ffjax.solution import make_problem
 
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("direct")
+
 OPTIONS = direct.DirectTranscription(knots=41, substeps=2)
 
 

@@ -22,6 +22,9 @@ from ffjax import mjx_check as mc
 from ffjax.ik import initial_state
 from ffjax.system import lemur4, make_system, planar2
 
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("mjx")
+
 
 def _box_inertia(rng, mass):
     """Inertia of a random box in a random orientation: a valid, non-diagonal rigid body."""

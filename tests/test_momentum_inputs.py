@@ -10,6 +10,9 @@ from ffjax import solution as fs
 from ffjax import wrench
 from ffjax.system import lemur4, planar2
 
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("momentum_inputs")
+
 SYSTEM = planar2()
 START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
 CONFIG = fs.SingleShooting(steps=100, reference_steps=50)

@@ -15,6 +15,9 @@ from ffjax import solution as fs
 from ffjax.kinematics import end_effector_position, end_effector_velocity
 from ffjax.system import planar2
 
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("solver")
+
 SYSTEM = planar2()
 STARTS = np.array([[0.5, 0.3], [0.5, 0.3], [0.45, 0.7], [0.9, 0.25]])
 GOALS = np.array([[0.8, 0.6], [0.9, 0.7], [0.6, 0.55], [0.75, 0.45]])

@@ -13,6 +13,9 @@ import time
 
 import pytest
 
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("study")
+
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 PAIRS = [(0.5, 0.3, 0.8, 0.6), (3.0, 0.3, 0.8, 0.6), (0.9, 0.25, 0.75, 0.45), (0.45, 0.7, 0.6, 0.55)]
 
