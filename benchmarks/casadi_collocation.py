@@ -179,7 +179,25 @@ class Collocation:
         wall = time.perf_counter() - t0
         st = self.solver.stats()
         return dict(cost=float(r["f"]), success=bool(st["success"]), status=st["return_status"],
-                    iterations=int(st["iter_count"]), solve_s=wall, w=np.asarray(r["x"]).ravel())
+                    iterations=int(st["iter_count"]), solve_s=wall, w=np.asarray(r["x"]).ravel(),
+                    lam_g=np.asarray(r["lam_g"]).ravel())
+
+    def costate_guess(self, lam_g) -> np.ndarray:
+        """``[lam(t0), nu]`` in ffjax's convention from IPOPT's multipliers (CasADi's
+        Lagrangian is ``f + lam_g^T g``): ``lam(t0) = dJ*/dx0 = -`` the multiplier of
+        ``X_0 - x0 = 0``; ``nu`` = the multipliers of ``psi = 0`` (the discrete
+        transversality ``lam(tf) = -lam_defect(N-1) = (d psi/dx)^T nu``)."""
+        nx, nt = 2 * self.model.nq, self.model.n_task
+        return np.concatenate([-lam_g[:nx], lam_g[-2 * nt:]])
+
+    def defect_costates(self, lam_g) -> np.ndarray:
+        """Costate estimates on the intervals (N, 2 n_q), at the interval midpoints ``tm``:
+        minus the multipliers of the node defects ``X_{k+1} - X_k - h/6 (...) = 0`` (the
+        discrete adjoint, first-order accurate in h)."""
+        nq, N = self.model.nq, self.intervals
+        nx = 2 * nq
+        k = nx + nq * (N + 1) + nq * N + nx * N
+        return -lam_g[k:k + nx * N].reshape(N, nx)
 
     def unpack(self, w) -> dict:
         out, k = {}, 0

@@ -1,19 +1,19 @@
-"""lemur4 paper case: ffjax's single shooting warm-started from a CasADi + IPOPT collocation
-(spec §6: a direct transcription reaches the optimum; the straight-line costate guess does
-not).  The collocation's states and torques (nodes and midpoints, 100 Hermite-Simpson
-intervals) go through ``guess.linear_adjoint_guess`` (costates from the linear adjoint
-along that trajectory, ``nu`` fitted to its torques); single shooting then solves the
-necessary conditions to 1e-9 and ``solution.extremal_record`` gives the cost and the
-open-loop replay, as ``ffjax.solve`` reports them.  Needs the ``bench`` extra (casadi).
+"""lemur4 paper case: ffjax's shooting warm-started from a CasADi + IPOPT collocation
+(spec §6: a direct transcription with its NLP multipliers as costates reaches the optimum;
+the straight-line costate guess does not).  Needs the ``bench`` extra (casadi).
 
-    PYTHONPATH=. .venv/bin/python benchmarks/lemur4_from_collocation.py [--steps 200 400]
+    PYTHONPATH=. .venv/bin/python benchmarks/lemur4_from_collocation.py [--method multiple --steps 400 --segments 40]
 
-Measured 2026-12-14 (2-core CPU): collocation 0.131795 (68.8 % below the straight line's
-0.42265), 57 IPOPT iterations, 145 s with the build.  Shooting from the linear-adjoint guess
-along it (200 steps) did NOT converge: 29 LM iterations, residual 6.3, the last iterate's
-cost 1.51 (224 s with compile).  The linear adjoint integrated backward on the 201
-collocation samples is not an accurate costate here; the next try is IPOPT's multipliers
-of the collocation defects as the costates (spec §6), not written yet.
+The collocation (100 Hermite-Simpson intervals) gives states and torques at its nodes and
+midpoints and IPOPT's multipliers: ``lam(t0)`` = minus the multiplier of the initial-state
+constraint, ``nu`` = the multipliers of psi (checked on planar2: equal to ffjax's converged
+unknowns to 5 digits), and the costates on the intervals = minus the defect multipliers.
+``--method single``: single shooting from ``[lam(t0), nu]``; ``--method multiple``
+(:mod:`ffjax.multiple_shooting`): the states and costates at ``--segments`` uniform nodes.
+``--guess linear_adjoint``: the costates from the linear adjoint along the collocation
+trajectory instead of the multipliers.  The record (cost, open-loop replay) is
+``solution.extremal_record`` as ``ffjax.solve`` reports it (per segment for multiple
+shooting).  Writes ``benchmarks/results/lemur4_from_collocation_<method>.json``.
 """
 
 from __future__ import annotations
@@ -35,16 +35,21 @@ sys.path.insert(0, os.path.dirname(__file__))
 from casadi_collocation import CasadiModel, Collocation  # noqa: E402
 from casadi_lemur4 import straight  # noqa: E402
 
-from ffjax import shooting  # noqa: E402
+from ffjax import multiple_shooting as ms  # noqa: E402
+from ffjax import ocp, shooting  # noqa: E402
 from ffjax import solution as fs  # noqa: E402
-from ffjax.guess import linear_adjoint_guess  # noqa: E402
+from ffjax.guess import linear_adjoint_costates  # noqa: E402
 from ffjax.system import lemur4  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--intervals", type=int, default=100)
-    ap.add_argument("--steps", type=int, nargs="+", default=[200])
+    ap.add_argument("--method", choices=["single", "multiple"], default="multiple")
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--segments", type=int, default=40)
+    ap.add_argument("--max-iterations", type=int, default=40)
+    ap.add_argument("--guess", choices=["multipliers", "linear_adjoint"], default="multipliers")
     args = ap.parse_args()
     system = lemur4()
     start, goal = np.array([0.8, -0.1, 0.4]), np.array([0.8, -0.1, 0.6])
@@ -53,34 +58,52 @@ def main() -> None:
     col = Collocation(CasadiModel(system), 4.0, args.intervals)
     r = col.solve(x0, goal, col.guess(*(np.asarray(a) for a in (ref.t, ref.q, ref.qd, ref.u))))
     s = col.unpack(r["w"])
-    out = dict(date=time.strftime("%Y-%m-%d %H:%M"), cost_straight=float(ref.cost),
+    out = dict(date=time.strftime("%Y-%m-%d %H:%M"), command="PYTHONPATH=. python benchmarks/lemur4_from_collocation.py "
+               + " ".join(sys.argv[1:]), cost_straight=float(ref.cost), guess=args.guess, method=args.method,
                collocation=dict(intervals=args.intervals, cost=r["cost"], success=r["success"], iterations=r["iterations"],
-                                wall_s=time.perf_counter() - t0), shooting=[])
+                                wall_s=time.perf_counter() - t0))
     print(json.dumps(out["collocation"]), flush=True)
+    problem = fs.make_problem(system, jnp.asarray(x0), jnp.asarray(goal), 4.0)
+    nx = problem.n_state
     tt = np.concatenate([col.t, col.tm])
     order = np.argsort(tt, kind="stable")
     t = jnp.asarray(tt[order])
     x = jnp.asarray(np.concatenate([s["X"], s["XM"]], axis=1)[:, order].T)
     u = jnp.asarray(np.concatenate([s["U"], s["UM"]], axis=1)[:, order].T)
-    problem = fs.make_problem(system, jnp.asarray(x0), jnp.asarray(goal), 4.0)
-    z0 = jax.jit(lambda: linear_adjoint_guess(problem, t, x, u))()
-    for steps in args.steps:
-        t1 = time.perf_counter()
-        root = jax.jit(lambda z: shooting.solve_shooting(problem, z, steps))(z0)
-        jax.block_until_ready(root.z)
-        t_shoot = time.perf_counter() - t1
-        _, cost, peak, pos, vel, traj = jax.jit(lambda z: fs.extremal_record(problem, z[: problem.n_state], steps, 2))(root.z)
-        ok = int(root.result) == 0 and float(root.residual) <= 1e-9 and float(pos) <= 1e-6 and float(vel) <= 1e-6
-        row = dict(steps=steps, converged=bool(ok), result=shooting.RESULTS.names[int(root.result)],
-                   residual=float(root.residual), iterations=int(root.iterations),
-                   cost_optimal=float(cost) if ok else None, reduction=(1 - float(cost) / float(ref.cost)) if ok else None,
-                   cost_last_iterate=float(cost), peak_torque=float(peak), openloop_position_error=float(pos),
-                   openloop_velocity_error=float(vel), shoot_wall_s_with_compile=t_shoot,
-                   theta1_range=float(np.ptp(np.asarray(traj.q[:, 6]))), theta3_range=float(np.ptp(np.asarray(traj.q[:, 8]))))
-        print(json.dumps(row), flush=True)
-        out["shooting"].append(row)
-        z0 = root.z
-    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "lemur4_from_collocation.json"), "w") as fh:
+    if args.guess == "multipliers":
+        z = col.costate_guess(r["lam_g"])
+        nu = jnp.asarray(z[nx:])
+        lam_f = np.asarray(ocp.transversality(problem, x[-1], nu))
+        t_lam = np.concatenate([[0.0], col.tm, [problem.duration]])
+        lam_s = np.concatenate([z[None, :nx], col.defect_costates(r["lam_g"]), lam_f[None]])
+        lam = jnp.asarray(np.stack([np.interp(np.asarray(t), t_lam, lam_s[:, j]) for j in range(nx)], axis=1))
+    else:
+        lam, nu = jax.jit(lambda: linear_adjoint_costates(problem, t, x, u))()
+    solver = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False, max_iterations=args.max_iterations)
+    t1 = time.perf_counter()
+    if args.method == "single":
+        z0 = jnp.concatenate([lam[0], nu])
+        root = jax.jit(lambda zz: shooting.solve_shooting(problem, zz, args.steps, solver))(z0)
+        nodes = None
+    else:
+        z0 = ms.node_guess(problem, t, x, lam, nu, args.segments)
+        root = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver))(z0)
+        nodes = ms.unknowns_to_nodes(problem, root.z, args.segments)[0]
+    jax.block_until_ready(root.z)
+    t_shoot = time.perf_counter() - t1
+    lam0 = root.z[:nx]
+    _, cost, peak, pos, vel, traj = jax.jit(lambda l0, y: fs.extremal_record(problem, l0, args.steps, 2, y))(lam0, nodes)
+    ok = int(root.result) == 0 and float(root.residual) <= 1e-9 and float(pos) <= 1e-6 and float(vel) <= 1e-6
+    out["shooting"] = dict(steps=args.steps, segments=args.segments if nodes is not None else 1, converged=bool(ok),
+                           result=shooting.RESULTS.names[int(root.result)], residual=float(root.residual),
+                           iterations=int(root.iterations), cost_optimal=float(cost) if ok else None,
+                           reduction=(1 - float(cost) / float(ref.cost)) if ok else None, cost_last_iterate=float(cost),
+                           peak_torque=float(peak), openloop_position_error=float(pos), openloop_velocity_error=float(vel),
+                           wall_s_with_compile=t_shoot, theta1_range=float(np.ptp(np.asarray(traj.q[:, 6]))),
+                           theta3_range=float(np.ptp(np.asarray(traj.q[:, 8]))))
+    print(json.dumps(out["shooting"]), flush=True)
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"lemur4_from_collocation_{args.method}.json")
+    with open(path, "w") as fh:
         json.dump(out, fh, indent=2)
 
 
