@@ -17,7 +17,9 @@ dynamically singular, or whose single shooting did not converge, is solved by co
 in the goal: first to a nearer goal on the same line (half way, then a quarter, until its
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
 warm-started from the previous solution, with the more cautious Nielsen damping
-(``robust_root``).  The path that converged is recorded.
+(``robust_root``).  The path that converged is recorded.  Multiple shooting
+(:mod:`ffjax.multiple_shooting`) is not a stage here yet: it needs node states and
+costates, and :func:`extremal_record` takes its nodes (``y_nodes``) for the record.
 
 Beyond the paper's problem (a goal velocity, an initial velocity, a satellite wrench): the
 paper's problem for the same pairs and cost is solved first, then a homotopy in those
