@@ -253,7 +253,12 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, 
     k = y_nodes.shape[0]
     tn = jnp.linspace(0.0, p.duration, k + 1)
     start = jnp.concatenate([y_nodes, jnp.zeros((k, 2), y_nodes.dtype)], axis=1)
-    seg = jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, steps // k, save=True))(start, tn[:-1], tn[1:])
+    if steps % k:
+        raise ValueError(f"steps ({steps}) must be a multiple of the {k} segments")
+    if k == 1:  # single shooting: no vmap of one lane in the hot loop
+        seg = rk4(rhs, start[0], 0.0, p.duration, steps, save=True)[None]
+    else:
+        seg = jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, steps // k, save=True))(start, tn[:-1], tn[1:])
     running = jnp.sum(seg[:, -1, -2:], axis=0)
     ys = jnp.concatenate([seg[:, :-1].reshape(k * (steps // k), -1), seg[-1, -1:]], axis=0)
     t = jnp.linspace(0.0, p.duration, steps + 1)
