@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from ffjax import ocp
 from ffjax.integrate import rk4
-from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, value_and_jacobian
+from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, terminal_residual, value_and_jacobian
 
 Array = jax.Array
 
@@ -72,45 +72,33 @@ def node_guess(problem: ocp.Problem, t: Array, x: Array, lam: Array, nu: Array, 
     return jnp.concatenate([y[0, problem.n_state :], y[1:].ravel(), nu])
 
 
-def _flows(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int) -> Array:
-    """``phi_k(y_k)`` for every segment (K, 2 n_x), one vmapped integration."""
+def _segment_flow(problem: ocp.Problem, segments: int, steps: int):
+    """``(flow(y, k) = phi_k(y)``, the segment index array): RK4 of eq 31 over segment k."""
     tn = node_times(problem, segments)
     rhs = ocp.extremal_rhs_function(problem)
-    per = steps // segments
-    return jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, per))(y_nodes, tn[:-1], tn[1:])
+    return (lambda y, k: rk4(rhs, y, tn[k], tn[k + 1], steps // segments)), jnp.arange(segments)
 
 
 def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int, difference: bool):
     """``phi_k(y_k)`` (K, 2 n_x) and ``d phi_k / d y_k`` (K, 2 n_x, 2 n_x)."""
-    tn = node_times(problem, segments)
-    rhs = ocp.extremal_rhs_function(problem)
-    per = steps // segments
-
-    def flow(y, a, b):
-        return rk4(rhs, y, a, b, per)
-
+    flow, ks = _segment_flow(problem, segments, steps)
     if not difference:
-        return jax.vmap(lambda y, a, b: value_and_jacobian(lambda yy: flow(yy, a, b), y))(y_nodes, tn[:-1], tn[1:])
+        return jax.vmap(lambda y, k: value_and_jacobian(lambda yy: flow(yy, k), y))(y_nodes, ks)
     ny = y_nodes.shape[1]
     eps = 1e-7 * jnp.maximum(1.0, jnp.abs(y_nodes))  # (K, ny)
     dirs = jnp.concatenate([jnp.zeros((segments, 1, ny), y_nodes.dtype), jax.vmap(jnp.diag)(eps)], axis=1)
-    ys = jax.vmap(lambda y, d, a, b: jax.vmap(lambda dd: flow(y + dd, a, b))(d))(y_nodes, dirs, tn[:-1], tn[1:])
+    ys = jax.vmap(lambda y, d, k: jax.vmap(lambda dd: flow(y + dd, k))(d))(y_nodes, dirs, ks)
     phi = ys[:, 0]
     sens = jnp.swapaxes(ys[:, 1:] - phi[:, None], 1, 2) / eps[:, None, :]
     return phi, sens
 
 
-def _terminal(problem: ocp.Problem, y_end: Array, nu: Array) -> Array:
-    nx = problem.n_state
-    x_f, lam_f = y_end[:nx], y_end[nx:]
-    return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
-
-
 def multiple_shooting_residual(problem: ocp.Problem, z: Array, segments: int, steps: int) -> Array:
     """``R(Z)``: continuity at the inner nodes, then psi and transversality at ``tf``."""
     y_nodes, nu = unknowns_to_nodes(problem, z, segments)
-    phi = _flows(problem, y_nodes, segments, steps)
-    return jnp.concatenate([(phi[:-1] - y_nodes[1:]).ravel(), _terminal(problem, phi[-1], nu)])
+    flow, ks = _segment_flow(problem, segments, steps)
+    phi = jax.vmap(flow)(y_nodes, ks)
+    return jnp.concatenate([(phi[:-1] - y_nodes[1:]).ravel(), terminal_residual(problem, phi[-1], nu)])
 
 
 def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: int, difference: bool = True):
@@ -120,7 +108,7 @@ def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: 
     y_nodes, nu = unknowns_to_nodes(problem, z, segments)
     phi, sens = _flows_and_sensitivities(problem, y_nodes, segments, steps, difference)
     n_nu = nu.shape[0]
-    term, dterm = value_and_jacobian(lambda a: _terminal(problem, a[:ny], a[ny:]), jnp.concatenate([phi[-1], nu]))
+    term, dterm = value_and_jacobian(lambda a: terminal_residual(problem, a[:ny], a[ny:]), jnp.concatenate([phi[-1], nu]))
     dterm_dy, dterm_dnu = dterm[:, :ny], dterm[:, ny:]
     rows = (segments - 1) * ny + term.shape[0]
     # Columns over the extended unknowns [y_0 .. y_{K-1}, nu]; the fixed x0 columns are dropped below.

@@ -55,9 +55,13 @@ def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool
 def shooting_residual(problem: ocp.Problem, z: Array, steps: int) -> Array:
     """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu]`` for the unknowns ``z = [lam0, nu]``."""
     lam0, nu = split_unknowns(problem, z)
-    y = integrate_extremal(problem, lam0, steps)
+    return terminal_residual(problem, integrate_extremal(problem, lam0, steps), nu)
+
+
+def terminal_residual(problem: ocp.Problem, y_f: Array, nu: Array) -> Array:
+    """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu]`` at ``y_f = [x(tf), lam(tf)]``."""
     nx = problem.n_state
-    x_f, lam_f = y[:nx], y[nx:]
+    x_f, lam_f = y_f[:nx], y_f[nx:]
     return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
 
 
