@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=40)
     ap.add_argument("--max-iterations", type=int, default=40)
     ap.add_argument("--guess", choices=["multipliers", "linear_adjoint"], default="multipliers")
+    ap.add_argument("--graded", action="store_true",
+                    help="nodes equidistributing the flow's growth rate, measured at the guess on uniform nodes")
     args = ap.parse_args()
     system = lemur4()
     start, goal = np.array([0.8, -0.1, 0.4]), np.array([0.8, -0.1, 0.6])
@@ -80,21 +82,33 @@ def main() -> None:
     else:
         lam, nu = jax.jit(lambda: linear_adjoint_costates(problem, t, x, u))()
     solver = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False, max_iterations=args.max_iterations)
+    fractions = None
+    if args.method == "multiple" and args.graded:
+        z_u = ms.node_guess(problem, t, x, lam, nu, args.segments)
+        tm, rate = jax.jit(lambda zz: ms.segment_growth_rates(problem, zz, args.segments, args.steps))(z_u)
+        grid = jnp.concatenate([jnp.zeros(1), tm, problem.duration[None]])
+        dens = jnp.concatenate([rate[:1], rate, rate[-1:]])
+        fractions = ms.equidistributed_fractions(grid, dens, args.segments)
+        out["growth_rates_at_guess"] = np.asarray(rate).round(2).tolist()
+        out["node_times"] = (np.asarray(fractions) * 4.0).round(4).tolist()
     t1 = time.perf_counter()
     if args.method == "single":
         z0 = jnp.concatenate([lam[0], nu])
         root = jax.jit(lambda zz: shooting.solve_shooting(problem, zz, args.steps, solver))(z0)
         nodes = None
     else:
-        z0 = ms.node_guess(problem, t, x, lam, nu, args.segments)
-        root = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver))(z0)
+        z0 = ms.node_guess(problem, t, x, lam, nu, args.segments, fractions)
+        root = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver, fractions))(z0)
         nodes = ms.unknowns_to_nodes(problem, root.z, args.segments)[0]
     jax.block_until_ready(root.z)
     t_shoot = time.perf_counter() - t1
     lam0 = root.z[:nx]
-    _, cost, peak, pos, vel, traj = jax.jit(lambda l0, y: fs.extremal_record(problem, l0, args.steps, 2, y))(lam0, nodes)
+    t_nodes = None if nodes is None else ms.node_times(problem, args.segments, fractions)
+    _, cost, peak, pos, vel, traj = jax.jit(lambda l0, y: fs.extremal_record(problem, l0, args.steps, 2, y, t_nodes))(
+        lam0, nodes)
     ok = int(root.result) == 0 and float(root.residual) <= 1e-9 and float(pos) <= 1e-6 and float(vel) <= 1e-6
-    out["shooting"] = dict(steps=args.steps, segments=args.segments if nodes is not None else 1, converged=bool(ok),
+    out["shooting"] = dict(steps=args.steps, segments=args.segments if nodes is not None else 1, graded=args.graded,
+                           converged=bool(ok),
                            result=shooting.RESULTS.names[int(root.result)], residual=float(root.residual),
                            iterations=int(root.iterations), cost_optimal=float(cost) if ok else None,
                            reduction=(1 - float(cost) / float(ref.cost)) if ok else None, cost_last_iterate=float(cost),

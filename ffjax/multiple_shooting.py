@@ -37,7 +37,7 @@ from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, 
 
 Array = jax.Array
 
-__all__ = ["node_times", "node_guess", "unknowns_to_nodes", "multiple_shooting_residual", "residual_and_jacobian",
+__all__ = ["node_times", "equidistributed_fractions", "segment_growth_rates", "node_guess", "unknowns_to_nodes", "multiple_shooting_residual", "residual_and_jacobian",
            "solve_multiple_shooting", "single_shooting_unknowns"]
 
 
@@ -49,9 +49,28 @@ def _check_segments(steps: int, segments: int) -> int:
     return steps // segments
 
 
-def node_times(problem: ocp.Problem, segments: int) -> Array:
-    """``t_0 = 0 < ... < t_K = tf`` (K + 1,)."""
-    return jnp.linspace(0.0, problem.duration, segments + 1)
+def node_times(problem: ocp.Problem, segments: int, fractions: Array | None = None) -> Array:
+    """``t_0 = 0 < ... < t_K = tf`` (K + 1,): uniform, or ``fractions * tf`` for a graded grid
+    (``fractions`` (K + 1,) increasing from 0 to 1, e.g. :func:`equidistributed_fractions`)."""
+    if fractions is None:
+        return jnp.linspace(0.0, problem.duration, segments + 1)
+    if jnp.shape(fractions) != (segments + 1,):
+        raise ValueError(f"fractions must have shape ({segments + 1},) for {segments} segments, got {jnp.shape(fractions)}")
+    return jnp.asarray(fractions) * problem.duration
+
+
+def equidistributed_fractions(t: Array, density: Array, segments: int) -> Array:
+    """Node fractions (K + 1,) with equal integrals of ``density`` (> 0, sampled at the
+    increasing times ``t`` from 0 to tf, linear in between) on every segment.
+
+    With the density the local growth rate of the state-costate flow
+    (:func:`segment_growth_rates`), every segment's sensitivity grows by about the same
+    factor: short segments where the extremal is unstable (lemur4's theta1/theta3 swing),
+    long ones elsewhere."""
+    t = jnp.asarray(t)
+    cum = jnp.concatenate([jnp.zeros(1, t.dtype), jnp.cumsum(0.5 * (density[1:] + density[:-1]) * jnp.diff(t))])
+    tk = jnp.interp(jnp.linspace(0.0, cum[-1], segments + 1), cum, t)
+    return ((tk - t[0]) / (t[-1] - t[0])).at[0].set(0.0).at[-1].set(1.0)
 
 
 def unknowns_to_nodes(problem: ocp.Problem, z: Array, segments: int) -> tuple[Array, Array]:
@@ -63,25 +82,27 @@ def unknowns_to_nodes(problem: ocp.Problem, z: Array, segments: int) -> tuple[Ar
     return jnp.concatenate([y0[None], inner]), z[nx + (segments - 1) * ny :]
 
 
-def node_guess(problem: ocp.Problem, t: Array, x: Array, lam: Array, nu: Array, segments: int) -> Array:
+def node_guess(problem: ocp.Problem, t: Array, x: Array, lam: Array, nu: Array, segments: int,
+               fractions: Array | None = None) -> Array:
     """Unknowns ``Z`` from samples of a trajectory: states ``x`` (S, n_x) and costates ``lam``
     (S, n_x) at the sorted times ``t`` (S,), linearly interpolated to the nodes."""
-    tn = node_times(problem, segments)[:-1]
+    tn = node_times(problem, segments, fractions)[:-1]
     interp = jax.vmap(lambda col: jnp.interp(tn, t, col), in_axes=1, out_axes=1)
     y = jnp.concatenate([interp(x), interp(lam)], axis=1)
     return jnp.concatenate([y[0, problem.n_state :], y[1:].ravel(), nu])
 
 
-def _segment_flow(problem: ocp.Problem, segments: int, steps: int):
+def _segment_flow(problem: ocp.Problem, segments: int, steps: int, fractions: Array | None):
     """``(flow(y, k) = phi_k(y)``, the segment index array): RK4 of eq 31 over segment k."""
-    tn = node_times(problem, segments)
+    tn = node_times(problem, segments, fractions)
     rhs = ocp.extremal_rhs_function(problem)
     return (lambda y, k: rk4(rhs, y, tn[k], tn[k + 1], steps // segments)), jnp.arange(segments)
 
 
-def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int, difference: bool):
+def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int, difference: bool,
+                             fractions: Array | None = None):
     """``phi_k(y_k)`` (K, 2 n_x) and ``d phi_k / d y_k`` (K, 2 n_x, 2 n_x)."""
-    flow, ks = _segment_flow(problem, segments, steps)
+    flow, ks = _segment_flow(problem, segments, steps, fractions)
     if not difference:
         return jax.vmap(lambda y, k: value_and_jacobian(lambda yy: flow(yy, k), y))(y_nodes, ks)
     ny = y_nodes.shape[1]
@@ -93,20 +114,22 @@ def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int
     return phi, sens
 
 
-def multiple_shooting_residual(problem: ocp.Problem, z: Array, segments: int, steps: int) -> Array:
+def multiple_shooting_residual(problem: ocp.Problem, z: Array, segments: int, steps: int,
+                               fractions: Array | None = None) -> Array:
     """``R(Z)``: continuity at the inner nodes, then psi and transversality at ``tf``."""
     y_nodes, nu = unknowns_to_nodes(problem, z, segments)
-    flow, ks = _segment_flow(problem, segments, steps)
+    flow, ks = _segment_flow(problem, segments, steps, fractions)
     phi = jax.vmap(flow)(y_nodes, ks)
     return jnp.concatenate([(phi[:-1] - y_nodes[1:]).ravel(), terminal_residual(problem, phi[-1], nu)])
 
 
-def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: int, difference: bool = True):
+def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: int, difference: bool = True,
+                          fractions: Array | None = None):
     """``R(Z)`` and its dense Jacobian assembled from the segment sensitivities."""
     nx = problem.n_state
     ny = 2 * nx
     y_nodes, nu = unknowns_to_nodes(problem, z, segments)
-    phi, sens = _flows_and_sensitivities(problem, y_nodes, segments, steps, difference)
+    phi, sens = _flows_and_sensitivities(problem, y_nodes, segments, steps, difference, fractions)
     n_nu = nu.shape[0]
     term, dterm = value_and_jacobian(lambda a: terminal_residual(problem, a[:ny], a[ny:]), jnp.concatenate([phi[-1], nu]))
     dterm_dy, dterm_dnu = dterm[:, :ny], dterm[:, ny:]
@@ -125,14 +148,28 @@ def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: 
 
 
 def solve_multiple_shooting(problem: ocp.Problem, z0: Array, segments: int, steps: int,
-                            solver: LevenbergMarquardt = LevenbergMarquardt(initial_damping=1e-6, line_search=False)
-                            ) -> RootResult:
-    """Multiple shooting on ``segments`` segments of ``steps / segments`` RK4 steps each,
-    from the unknowns ``z0`` (:func:`node_guess`).  The root's ``residual`` is the max over
-    continuity, terminal and transversality conditions."""
+                            solver: LevenbergMarquardt = LevenbergMarquardt(initial_damping=1e-6, line_search=False),
+                            fractions: Array | None = None) -> RootResult:
+    """Multiple shooting on ``segments`` segments of ``steps / segments`` RK4 steps each
+    (uniform nodes, or the graded ``fractions``), from the unknowns ``z0``
+    (:func:`node_guess`).  The root's ``residual`` is the max over continuity, terminal and
+    transversality conditions."""
     _check_segments(steps, segments)
-    return levenberg_marquardt(lambda z: multiple_shooting_residual(problem, z, segments, steps), z0, solver,
-                               lambda z: residual_and_jacobian(problem, z, segments, steps, solver.difference_jacobian))
+    return levenberg_marquardt(lambda z: multiple_shooting_residual(problem, z, segments, steps, fractions), z0, solver,
+                               lambda z: residual_and_jacobian(problem, z, segments, steps, solver.difference_jacobian,
+                                                               fractions))
+
+
+def segment_growth_rates(problem: ocp.Problem, z: Array, segments: int, steps: int,
+                         fractions: Array | None = None) -> tuple[Array, Array]:
+    """``(t_mid (K,), log(sigma_max(d phi_k / d y_k)) / h_k (K,))``: how fast the
+    state-costate flow amplifies perturbations on each segment (per second), the density
+    for :func:`equidistributed_fractions`."""
+    y_nodes, _ = unknowns_to_nodes(problem, z, segments)
+    _, sens = _flows_and_sensitivities(problem, y_nodes, segments, steps, True, fractions)
+    tn = node_times(problem, segments, fractions)
+    growth = jnp.log(jnp.linalg.svd(sens, compute_uv=False)[:, 0])
+    return 0.5 * (tn[1:] + tn[:-1]), growth / jnp.diff(tn)
 
 
 def single_shooting_unknowns(problem: ocp.Problem, z: Array, segments: int) -> Array:

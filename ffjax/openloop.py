@@ -18,9 +18,10 @@ Array = jax.Array
 
 
 def hermite(t_nodes: Array, u: Array, udot: Array, t) -> Array:
-    """Cubic Hermite interpolation of ``u`` (K, n) with slopes ``udot`` on a uniform grid."""
-    h = t_nodes[1] - t_nodes[0]
-    k = jnp.clip(jnp.floor((t - t_nodes[0]) / h).astype(jnp.int32), 0, t_nodes.shape[0] - 2)
+    """Cubic Hermite interpolation of ``u`` (K, n) with slopes ``udot`` on the increasing
+    grid ``t_nodes`` (K,), uniform or not (a graded multiple-shooting grid)."""
+    k = jnp.clip(jnp.searchsorted(t_nodes, t, side="right") - 1, 0, t_nodes.shape[0] - 2)
+    h = t_nodes[k + 1] - t_nodes[k]
     s = (t - t_nodes[k]) / h
     h00 = 2 * s**3 - 3 * s**2 + 1
     h10 = s**3 - 2 * s**2 + s

@@ -229,16 +229,18 @@ def _in_groups(one, group: int | None, *args):
     return jax.lax.map(lambda a: one(*a), args, batch_size=group)
 
 
-def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, y_nodes: Array | None = None):
+def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, y_nodes: Array | None = None,
+                    t_nodes: Array | None = None):
     """The extremal from ``[x0, lam0]`` on ``steps`` RK4 steps: ``(objective, cost, peak |u|,
     open-loop position error, open-loop velocity error, trajectory)``.  ``objective`` is the
     integral of the problem's running cost, ``cost`` that of ``u^T u / 2`` (spec §2), both
     integrated with the extremal; the open-loop replay runs at ``steps * check_refine``.
 
     ``y_nodes`` (K, 2 n_x): a multiple-shooting solution's states and costates at its K
-    uniform segment starts (:mod:`ffjax.multiple_shooting`); each segment is integrated
-    from its own node (``steps / K`` steps), ``lam0`` is then unused.  The open-loop replay
-    still runs the whole motion from ``x0``, so continuity is checked independently."""
+    segment starts (:mod:`ffjax.multiple_shooting`), at the node times ``t_nodes`` (K + 1,;
+    uniform when omitted); each segment is integrated from its own node (``steps / K``
+    steps), ``lam0`` is then unused.  The open-loop replay still runs the whole motion from
+    ``x0``, so continuity is checked independently."""
     sys, nx = p.system, p.n_state
     rhs_extremal = ocp.extremal_rhs_function(p)
 
@@ -251,7 +253,9 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, 
     if y_nodes is None:
         y_nodes = jnp.concatenate([p.x0, lam0])[None]
     k = y_nodes.shape[0]
-    tn = jnp.linspace(0.0, p.duration, k + 1)
+    tn = jnp.linspace(0.0, p.duration, k + 1) if t_nodes is None else jnp.asarray(t_nodes)
+    if tn.shape != (k + 1,):
+        raise ValueError(f"t_nodes must have shape ({k + 1},) for {k} segments, got {tn.shape}")
     start = jnp.concatenate([y_nodes, jnp.zeros((k, 2), y_nodes.dtype)], axis=1)
     if steps % k:
         raise ValueError(f"steps ({steps}) must be a multiple of the {k} segments")
@@ -261,7 +265,11 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, 
         seg = jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, steps // k, save=True))(start, tn[:-1], tn[1:])
     running = jnp.sum(seg[:, -1, -2:], axis=0)
     ys = jnp.concatenate([seg[:, :-1].reshape(k * (steps // k), -1), seg[-1, -1:]], axis=0)
-    t = jnp.linspace(0.0, p.duration, steps + 1)
+    if t_nodes is None:
+        t = jnp.linspace(0.0, p.duration, steps + 1)
+    else:
+        frac = jnp.arange(steps // k) / (steps // k)
+        t = jnp.concatenate([(tn[:-1, None] + frac[None] * (tn[1:] - tn[:-1])[:, None]).ravel(), tn[-1:]])
     x, lam = ys[:, :nx], ys[:, nx:-2]
 
     def control_and_rate(xx, ll, tt):

@@ -73,3 +73,45 @@ def test_bad_segments_are_refused(extremal):
     p, _, _, zn = extremal
     with pytest.raises(ValueError, match="multiple of segments"):
         ms.solve_multiple_shooting(p, zn, 7, STEPS)  # 100 steps, 7 segments
+
+
+def test_graded_nodes_reach_the_same_extremal(extremal):
+    """Nodes equidistributing the flow's growth rate: a different RK4 grid (short steps
+    where the flow is unstable), the same extremal to within the discretization error."""
+    p, sol, _, zn = extremal
+    tm, rate = jax.jit(lambda zz: ms.segment_growth_rates(p, zz, SEGMENTS, STEPS))(zn)
+    assert np.all(np.asarray(rate) > 0.0)
+    grid = jnp.concatenate([jnp.zeros(1), tm, p.duration[None]])
+    frac = ms.equidistributed_fractions(grid, jnp.concatenate([rate[:1], rate, rate[-1:]]), SEGMENTS)
+    h = np.diff(np.asarray(frac))
+    assert np.all(h > 0.0) and abs(float(frac[0])) == 0.0 and float(frac[-1]) == 1.0
+    assert h.max() / h.min() > 1.05  # graded, not uniform
+    t = jnp.linspace(0.0, 4.0, STEPS + 1)
+    ys = jax.jit(lambda lam0: shooting.integrate_extremal(p, lam0, STEPS, save=True))(sol.unknowns[: p.n_state])
+    nx = p.n_state
+    z0 = ms.node_guess(p, t, ys[:, :nx], ys[:, nx:], jnp.asarray(sol.unknowns[nx:]), SEGMENTS, frac)
+    # A residual of 1e-9 leaves the cost 3e-7 (relative) off here: solve tighter, so the
+    # comparison below measures the discretization alone.
+    solver = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False, tol=1e-11)
+    root = jax.jit(lambda zz: ms.solve_multiple_shooting(p, zz, SEGMENTS, STEPS, solver, frac))(z0)
+    assert int(root.result) == shooting.RESULTS.successful and float(root.residual) <= 1e-11
+    nodes, _ = ms.unknowns_to_nodes(p, root.z, SEGMENTS)
+    tn = ms.node_times(p, SEGMENTS, frac)
+    _, cost, _, pos, vel, traj = jax.jit(lambda y: fs.extremal_record(p, None, STEPS, 2, y, tn))(nodes)
+    # The record's time grid is the segments' own RK4 grid.
+    assert np.all(np.diff(np.asarray(traj.t)) > 0.0) and float(traj.t[-1]) == pytest.approx(4.0, abs=1e-14)
+    # 100 uniform steps are 3.4e-8 (relative) from the step-converged cost (README, step
+    # refinement); RK4's error grows as h^4, so the graded grid's longest segment bounds its
+    # error by 3.4e-8 (h_max / h_uniform)^4, and the two costs differ by at most the sum.
+    bound = 3.4e-8 * (1.0 + (h.max() * SEGMENTS) ** 4)
+    assert abs(float(cost) - float(sol.cost_optimal)) <= bound * float(sol.cost_optimal)
+    assert float(pos) <= 1e-6 and float(vel) <= 1e-6
+
+
+def test_equidistributed_fractions_of_a_linear_density():
+    # density 2 t on [0, 1]: equal integrals put node k at sqrt(k / K).
+    t = jnp.linspace(0.0, 1.0, 2001)
+    frac = ms.equidistributed_fractions(t, 2.0 * t, 8)
+    np.testing.assert_allclose(frac, np.sqrt(np.arange(9) / 8), atol=1e-3)
+    with pytest.raises(ValueError, match="shape"):
+        ms.node_times(None, 4, jnp.linspace(0.0, 1.0, 4))
