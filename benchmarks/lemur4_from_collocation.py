@@ -10,6 +10,10 @@ constraint, ``nu`` = the multipliers of psi (checked on planar2: equal to ffjax'
 unknowns to 5 digits), and the costates on the intervals = minus the defect multipliers.
 ``--method single``: single shooting from ``[lam(t0), nu]``; ``--method multiple``
 (:mod:`ffjax.multiple_shooting`): the states and costates at ``--segments`` uniform nodes.
+``--graded``: node times equidistributing the growth rate of the state-costate flow
+(``multiple_shooting.segment_growth_rates`` at the guess on uniform nodes).  ``--restarts``:
+repeated solves from the last iterate, each saved to ``results/lemur4_ms[_graded].npz``
+(``benchmarks/lemur4_check_solution.py`` re-checks it from scratch).
 ``--guess linear_adjoint``: the costates from the linear adjoint along the collocation
 trajectory instead of the multipliers.  The record (cost, open-loop replay) is
 ``solution.extremal_record`` as ``ffjax.solve`` reports it (per segment for multiple
@@ -50,6 +54,9 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=40)
     ap.add_argument("--max-iterations", type=int, default=40)
     ap.add_argument("--guess", choices=["multipliers", "linear_adjoint"], default="multipliers")
+    ap.add_argument("--restarts", type=int, default=1,
+                    help="multiple shooting: up to this many solves of --max-iterations each, every one from the "
+                         "last iterate with the damping reset; the iterate is saved after each")
     ap.add_argument("--graded", action="store_true",
                     help="nodes equidistributing the flow's growth rate, measured at the guess on uniform nodes")
     args = ap.parse_args()
@@ -92,13 +99,28 @@ def main() -> None:
         out["growth_rates_at_guess"] = np.asarray(rate).round(2).tolist()
         out["node_times"] = (np.asarray(fractions) * 4.0).round(4).tolist()
     t1 = time.perf_counter()
+    total = 0
     if args.method == "single":
         z0 = jnp.concatenate([lam[0], nu])
         root = jax.jit(lambda zz: shooting.solve_shooting(problem, zz, args.steps, solver))(z0)
         nodes = None
     else:
         z0 = ms.node_guess(problem, t, x, lam, nu, args.segments, fractions)
-        root = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver, fractions))(z0)
+        run = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver, fractions))
+        frac_saved = ms.node_times(problem, args.segments, fractions) / problem.duration
+        out["restarts"], total = [], 0
+        for _ in range(args.restarts):
+            root = run(z0)
+            total += int(root.iterations)
+            out["restarts"].append(dict(result=shooting.RESULTS.names[int(root.result)], residual=float(root.residual),
+                                        iterations=int(root.iterations), wall_s=time.perf_counter() - t1))
+            print(json.dumps(out["restarts"][-1]), flush=True)
+            np.savez(os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "lemur4_ms_graded.npz"
+                                  if args.graded else "lemur4_ms.npz"), z=np.asarray(root.z), fractions=np.asarray(frac_saved),
+                     steps=args.steps, segments=args.segments, start=start, goal=goal, duration=4.0, iterations=total)
+            if int(root.result) == shooting.RESULTS.successful or not np.all(np.isfinite(np.asarray(root.z))):
+                break
+            z0 = root.z
         nodes = ms.unknowns_to_nodes(problem, root.z, args.segments)[0]
     jax.block_until_ready(root.z)
     t_shoot = time.perf_counter() - t1
@@ -110,7 +132,7 @@ def main() -> None:
     out["shooting"] = dict(steps=args.steps, segments=args.segments if nodes is not None else 1, graded=args.graded,
                            converged=bool(ok),
                            result=shooting.RESULTS.names[int(root.result)], residual=float(root.residual),
-                           iterations=int(root.iterations), cost_optimal=float(cost) if ok else None,
+                           iterations=total if nodes is not None else int(root.iterations), cost_optimal=float(cost) if ok else None,
                            reduction=(1 - float(cost) / float(ref.cost)) if ok else None, cost_last_iterate=float(cost),
                            peak_torque=float(peak), openloop_position_error=float(pos), openloop_velocity_error=float(vel),
                            wall_s_with_compile=t_shoot, theta1_range=float(np.ptp(np.asarray(traj.q[:, 6]))),
