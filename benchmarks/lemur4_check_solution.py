@@ -9,7 +9,9 @@ boundary-value condition (continuity at the inner nodes, psi, transversality), t
 that ``ffjax.solve`` would print (``solution.extremal_record``: cost integrated with the
 extremal, peak torque, the open-loop replay of the torques from ``x0`` at twice the steps),
 the straight-line reference and the reduction.  ``converged`` uses the solver's own test
-(residual <= 1e-9, open-loop errors <= 1e-6 m and m/s).  Prints one JSON object.
+(residual <= 1e-9, open-loop errors <= 1e-6 m and m/s); ``cost`` and ``reduction`` are
+those of the saved iterate, an optimum only where ``converged`` is true.  Prints one JSON
+object.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ def main() -> None:
                residual=residual, residual_continuity=float(jnp.max(jnp.abs(r[: (segments - 1) * 2 * problem.n_state]))),
                residual_terminal=float(jnp.max(jnp.abs(r[(segments - 1) * 2 * problem.n_state:]))),
                openloop_position_error=float(pos), openloop_velocity_error=float(vel), converged=bool(ok),
-               cost_optimal=float(cost), cost_straight=ref["cost_straight"], reduction=1.0 - float(cost) / ref["cost_straight"],
+               cost=float(cost), cost_straight=ref["cost_straight"], reduction=1.0 - float(cost) / ref["cost_straight"],
                peak_torque=float(peak), theta1_range=float(np.ptp(q[:, 6])), theta3_range=float(np.ptp(q[:, 8])),
                nu=np.asarray(nu).tolist(), shortest_segment_s=float(jnp.min(jnp.diff(tn))),
                longest_segment_s=float(jnp.max(jnp.diff(tn))))
