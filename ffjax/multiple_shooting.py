@@ -24,6 +24,13 @@ conditions are those of ``ocp`` (autodiff), unchanged.
 
 The guess is a sampled trajectory of states and costates (:func:`node_guess`), e.g. a
 direct transcription's states and NLP multipliers (spec §6), or a neighbouring extremal.
+
+Nodes are uniform, or graded by ``fractions`` (:func:`equidistributed_fractions` of the
+flow's growth rate, :func:`segment_growth_rates`), with ``steps / K`` RK4 steps on every
+segment, so short segments also get short steps.  On lemur4 the flow grows perturbations
+by up to 1.9e5 over a uniform 0.2 s segment in the swing; graded nodes took multiple
+shooting from a 5.7e-6 stall (uniform, 200 steps) to 2.3e-8 (40 graded segments, 400
+steps), not yet to the 1e-9 tolerance (README, Known limits).
 """
 
 from __future__ import annotations
@@ -37,8 +44,8 @@ from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, 
 
 Array = jax.Array
 
-__all__ = ["node_times", "equidistributed_fractions", "segment_growth_rates", "node_guess", "unknowns_to_nodes", "multiple_shooting_residual", "residual_and_jacobian",
-           "solve_multiple_shooting", "single_shooting_unknowns"]
+__all__ = ["node_times", "equidistributed_fractions", "segment_growth_rates", "node_guess", "unknowns_to_nodes",
+           "multiple_shooting_residual", "residual_and_jacobian", "solve_multiple_shooting", "single_shooting_unknowns"]
 
 
 def _check_segments(steps: int, segments: int) -> int:
