@@ -51,7 +51,8 @@ def main() -> None:
     _, cost, peak, pos, vel, traj = jax.jit(lambda y: fs.extremal_record(problem, None, steps, 2, y, tn))(nodes)
     ref = ffjax.reference(system, start, goal, duration)
     residual = float(jnp.max(jnp.abs(r)))
-    ok = residual <= 1e-9 and float(pos) <= 1e-6 and float(vel) <= 1e-6
+    config = fs.SingleShooting()  # the tolerances ffjax.solve applies
+    ok = residual <= config.root.tol and float(pos) <= config.check_tol and float(vel) <= config.check_tol
     q = np.asarray(traj.q)
     out = dict(file=os.path.relpath(path), steps=steps, segments=segments, unknowns=int(z.shape[0]),
                residual=residual, residual_continuity=float(jnp.max(jnp.abs(r[: (segments - 1) * 2 * problem.n_state]))),
