@@ -23,6 +23,7 @@ shooting).  Writes ``benchmarks/results/lemur4_from_collocation_<method>.json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -57,6 +58,9 @@ def main() -> None:
     ap.add_argument("--restarts", type=int, default=1,
                     help="multiple shooting: up to this many solves of --max-iterations each, every one from the "
                          "last iterate with the damping reset; the iterate is saved after each")
+    ap.add_argument("--exact-restarts", type=int, default=0,
+                    help="the last this many restarts use the exact forward-mode Jacobian (on lemur4 the "
+                         "forward differences stall at a residual of about 2e-8)")
     ap.add_argument("--graded", action="store_true",
                     help="nodes equidistributing the flow's growth rate, measured at the guess on uniform nodes")
     args = ap.parse_args()
@@ -106,11 +110,13 @@ def main() -> None:
         nodes = None
     else:
         z0 = ms.node_guess(problem, t, x, lam, nu, args.segments, fractions)
-        run = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver, fractions))
+        exact = dataclasses.replace(solver, difference_jacobian=False)
+        run_fd = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver, fractions))
+        run_ad = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, exact, fractions))
         frac_saved = ms.node_times(problem, args.segments, fractions) / problem.duration
         out["restarts"], total = [], 0
-        for _ in range(args.restarts):
-            root = run(z0)
+        for i in range(args.restarts):
+            root = (run_ad if i >= args.restarts - args.exact_restarts else run_fd)(z0)
             total += int(root.iterations)
             out["restarts"].append(dict(result=shooting.RESULTS.names[int(root.result)], residual=float(root.residual),
                                         iterations=int(root.iterations), wall_s=time.perf_counter() - t1))

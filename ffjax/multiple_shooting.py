@@ -30,7 +30,9 @@ flow's growth rate, :func:`segment_growth_rates`), with ``steps / K`` RK4 steps 
 segment, so short segments also get short steps.  On lemur4 the flow grows perturbations
 by up to 1.9e5 over a uniform 0.2 s segment in the swing; graded nodes took multiple
 shooting from a 5.7e-6 stall (uniform, 200 steps) to 2.3e-8 (40 graded segments, 400
-steps), not yet to the 1e-9 tolerance (README, Known limits).
+steps) with the forward-difference Jacobian, whose truncation error along the strongly
+curved directions sets that floor; the exact forward-mode Jacobian
+(``LevenbergMarquardt(difference_jacobian=False)``) then converged it (7.8e-10; README).
 """
 
 from __future__ import annotations
