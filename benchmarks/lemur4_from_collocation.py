@@ -96,11 +96,7 @@ def main() -> None:
     fractions = None
     if args.method == "multiple" and args.graded:
         z_u = ms.node_guess(problem, t, x, lam, nu, args.segments)
-        tm, rate = jax.jit(lambda zz: ms.segment_growth_rates(problem, zz, args.segments, args.steps))(z_u)
-        grid = jnp.concatenate([jnp.zeros(1), tm, problem.duration[None]])
-        dens = jnp.concatenate([rate[:1], rate, rate[-1:]])
-        fractions = ms.equidistributed_fractions(grid, dens, args.segments)
-        out["growth_rates_at_guess"] = np.asarray(rate).round(2).tolist()
+        fractions = jax.jit(lambda zz: ms.graded_fractions(problem, zz, args.segments, args.steps))(z_u)
         out["node_times"] = (np.asarray(fractions) * 4.0).round(4).tolist()
     t1 = time.perf_counter()
     total = 0
@@ -114,7 +110,7 @@ def main() -> None:
         run_fd = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, solver, fractions))
         run_ad = jax.jit(lambda zz: ms.solve_multiple_shooting(problem, zz, args.segments, args.steps, exact, fractions))
         frac_saved = ms.node_times(problem, args.segments, fractions) / problem.duration
-        out["restarts"], total = [], 0
+        out["restarts"] = []
         for i in range(args.restarts):
             root = (run_ad if i >= args.restarts - args.exact_restarts else run_fd)(z0)
             total += int(root.iterations)
@@ -134,7 +130,9 @@ def main() -> None:
     t_nodes = None if nodes is None else ms.node_times(problem, args.segments, fractions)
     _, cost, peak, pos, vel, traj = jax.jit(lambda l0, y: fs.extremal_record(problem, l0, args.steps, 2, y, t_nodes))(
         lam0, nodes)
-    ok = int(root.result) == 0 and float(root.residual) <= 1e-9 and float(pos) <= 1e-6 and float(vel) <= 1e-6
+    config = fs.SingleShooting()  # the tolerances ffjax.solve applies
+    ok = (int(root.result) == 0 and float(root.residual) <= config.root.tol and float(pos) <= config.check_tol
+          and float(vel) <= config.check_tol)
     out["shooting"] = dict(steps=args.steps, segments=args.segments if nodes is not None else 1, graded=args.graded,
                            converged=bool(ok),
                            result=shooting.RESULTS.names[int(root.result)], residual=float(root.residual),

@@ -46,7 +46,7 @@ from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, 
 
 Array = jax.Array
 
-__all__ = ["node_times", "equidistributed_fractions", "segment_growth_rates", "node_guess", "unknowns_to_nodes",
+__all__ = ["node_times", "equidistributed_fractions", "segment_growth_rates", "graded_fractions", "node_guess", "unknowns_to_nodes",
            "multiple_shooting_residual", "residual_and_jacobian", "solve_multiple_shooting", "single_shooting_unknowns"]
 
 
@@ -179,6 +179,15 @@ def segment_growth_rates(problem: ocp.Problem, z: Array, segments: int, steps: i
     tn = node_times(problem, segments, fractions)
     growth = jnp.log(jnp.linalg.svd(sens, compute_uv=False)[:, 0])
     return 0.5 * (tn[1:] + tn[:-1]), growth / jnp.diff(tn)
+
+
+def graded_fractions(problem: ocp.Problem, z: Array, segments: int, steps: int) -> Array:
+    """Node fractions equidistributing the growth rates measured at the unknowns ``z`` on
+    ``segments`` uniform nodes (:func:`segment_growth_rates`, held constant from ``t = 0`` to
+    the first midpoint and from the last midpoint to ``tf``)."""
+    tm, rate = segment_growth_rates(problem, z, segments, steps)
+    grid = jnp.concatenate([jnp.zeros(1, tm.dtype), tm, jnp.reshape(problem.duration, (1,)).astype(tm.dtype)])
+    return equidistributed_fractions(grid, jnp.concatenate([rate[:1], rate, rate[-1:]]), segments)
 
 
 def single_shooting_unknowns(problem: ocp.Problem, z: Array, segments: int) -> Array:

@@ -79,10 +79,9 @@ def test_graded_nodes_reach_the_same_extremal(extremal):
     """Nodes equidistributing the flow's growth rate: a different RK4 grid (short steps
     where the flow is unstable), the same extremal to within the discretization error."""
     p, sol, _, zn = extremal
-    tm, rate = jax.jit(lambda zz: ms.segment_growth_rates(p, zz, SEGMENTS, STEPS))(zn)
+    _, rate = jax.jit(lambda zz: ms.segment_growth_rates(p, zz, SEGMENTS, STEPS))(zn)
     assert np.all(np.asarray(rate) > 0.0)
-    grid = jnp.concatenate([jnp.zeros(1), tm, p.duration[None]])
-    frac = ms.equidistributed_fractions(grid, jnp.concatenate([rate[:1], rate, rate[-1:]]), SEGMENTS)
+    frac = jax.jit(lambda zz: ms.graded_fractions(p, zz, SEGMENTS, STEPS))(zn)
     h = np.diff(np.asarray(frac))
     assert np.all(h > 0.0) and abs(float(frac[0])) == 0.0 and float(frac[-1]) == 1.0
     assert h.max() / h.min() > 1.05  # graded, not uniform
