@@ -46,6 +46,7 @@ def cmd_solve(args) -> int:
     from ffjax.system import preset
 
     system = preset(args.system)
+    args.steps = args.steps or fs.default_steps(system)
     config = fs.SingleShooting(steps=args.steps)
     cost = BUILTIN[args.cost]
     t = time.perf_counter()
@@ -83,8 +84,11 @@ def _time_arg(value: str):
 
 
 def cmd_study(args) -> int:
+    import ffjax.solution as fs
     from ffjax.study import run_study
+    from ffjax.system import preset
 
+    args.steps = args.steps or fs.default_steps(preset(args.system))
     summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
                         out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps,
                         robust=not args.no_robust)
@@ -93,8 +97,11 @@ def cmd_study(args) -> int:
 
 
 def cmd_plot(args) -> int:
+    import ffjax.solution as fs
     from ffjax.plot import plot_pair
+    from ffjax.system import preset
 
+    args.steps = args.steps or fs.default_steps(preset(args.system))
     files = plot_pair(args.system, args.start, args.goal, args.time, args.out, steps=args.steps)
     print("\n".join(files))
     return 0
@@ -140,7 +147,7 @@ def main(argv=None) -> int:
     p.add_argument("--cost", default="torque", choices=sorted(BUILTIN),
                    help="running cost (ffjax.costs.BUILTIN; 'torque' is the paper's)")
     p.add_argument("--goal-velocity", type=float, nargs="+", default=None, help="final end-effector velocity (m/s)")
-    p.add_argument("--steps", type=int, default=200, help="RK4 steps of the extremal")
+    p.add_argument("--steps", type=int, default=None, help="RK4 steps of the extremal (default 200 planar, 400 spatial)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
 
@@ -151,7 +158,7 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", default=None, help="CSV with start_x,start_y[,start_z],goal_x,goal_y[,goal_z]")
     p.add_argument("--out", required=True)
     p.add_argument("--chunk", type=int, default=32, help="pairs per vmapped chunk")
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=None, help="RK4 steps (default 200 planar, 400 spatial)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-robust", action="store_true", help="skip the continuation retry of failed pairs")
@@ -160,7 +167,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("plot", help="paper-style figures of one pair")
     _common(p)
     p.add_argument("--out", required=True)
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=None, help="RK4 steps (default 200 planar, 400 spatial)")
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("check-mjx", help="replay the paper case in MuJoCo MJX and in ffjax, compare")

@@ -17,9 +17,14 @@ dynamically singular, or whose single shooting did not converge, is solved by co
 in the goal: first to a nearer goal on the same line (half way, then a quarter, until its
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
 warm-started from the previous solution, with the more cautious Nielsen damping
-(``robust_root``).  The path that converged is recorded.  Multiple shooting
-(:mod:`ffjax.multiple_shooting`) is not a stage here yet: it needs node states and
-costates, and :func:`extremal_record` takes its nodes (``y_nodes``) for the record.
+(``robust_root``).  The path that converged is recorded.
+
+Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
+collocation from the straight line, its multipliers as costates, then multiple shooting on
+nodes graded by the flow's growth rate; every pair of a spatial system goes there directly
+(the straight-line costate guess diverges on lemur4, spec §6), and with ``"fallback"`` also
+the pairs the two stages above miss.  Its lanes are recorded segment by segment from their
+nodes (:func:`extremal_record` with ``y_nodes``).
 
 Beyond the paper's problem (a goal velocity, an initial velocity, a satellite wrench): the
 paper's problem for the same pairs and cost is solved first, then a homotopy in those
@@ -41,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffjax import ocp, openloop, shooting
+from ffjax.collocation_stage import CollocationStage, solve_by_collocation
 from ffjax.constant import Constant
 from ffjax.guess import linear_adjoint_guess
 from ffjax.ik import initial_state, inverse_kinematics
@@ -51,8 +57,17 @@ from ffjax.system import System
 
 Array = jax.Array
 
-PATHS = {0: "single_shooting", 1: "continuation", 2: "homotopy", 3: "multi_start", 4: "from_torque_optimum", -1: "none"}
+PATHS = {0: "single_shooting", 1: "continuation", 2: "homotopy", 3: "multi_start", 4: "from_torque_optimum",
+         5: "collocation", -1: "none"}
 TORQUE_LIMIT = 15.0  # N m, the LEMUR joints' maximum (Table 2); reported, not imposed
+
+
+def default_steps(system: System) -> int:
+    """RK4 steps of the extremal over ``[0, tf]`` that the CLI uses: 200 for a planar
+    system (cost within 2e-9 relative of the step-refined value, README), 400 for a spatial
+    one (lemur4's fast theta1/theta3 swing: the open-loop replay at 800 steps then misses
+    the goal by 7.8e-7 m, within the 1e-6 m check)."""
+    return 200 if system.planar else 400
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +90,13 @@ class SingleShooting:
     shoot_group: int | None | str = "auto"
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
+    # Which pairs go through direct collocation and graded multiple shooting
+    # (ffjax.collocation_stage): "spatial": every pair of a spatial system, instead of the
+    # straight-line guess, which diverges there (spec §6); "fallback": those and also the
+    # pairs that single shooting and the continuation miss (singular straight lines);
+    # "never".  On lemur4, steps must resolve the fast swing: use 400 (README).
+    collocation: str = "spatial"
+    collocation_stage: CollocationStage = CollocationStage()
 
 
 @jax.tree_util.register_dataclass
@@ -302,6 +324,14 @@ def _finalize(x0: Array, goals: Array, z: Array, static: _Static, goal_velocitie
     return _over_batch(one, x0, goals, z, goal_velocities, durations)
 
 
+@functools.partial(jax.jit, static_argnames=("static",))
+def _finalize_nodes(x0: Array, goal: Array, y_nodes: Array, t_nodes: Array, static: _Static, duration: Array):
+    """:func:`_finalize` of one multiple-shooting lane from its nodes."""
+    config = static.config
+    p = static.problem(x0, goal, duration=duration)
+    return extremal_record(p, y_nodes[0, p.n_state:], config.steps, config.check_refine, y_nodes, t_nodes)
+
+
 # --- the entry point -------------------------------------------------------------------
 
 
@@ -412,13 +442,42 @@ def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
     if static.cost is not ocp.torque_norm:
         return _from_torque_optimum(static, x0, starts, goals, dur)
     cost_s, peak_s, singular, z0 = _prepare(jnp.asarray(x0), jnp.asarray(starts), jnp.asarray(goals), static, dur)
+    if _collocation_first(static):
+        b = x0.shape[0]
+        out = dict(z=np.full(np.shape(z0), np.nan), residual=np.full(b, np.nan),
+                   result=np.full(b, shooting.RESULTS.nonfinite), iterations=np.zeros(b, np.int64),
+                   singular=np.array(singular), cost_straight=cost_s, peak_straight=peak_s, path=np.full(b, -1))
+        _collocate_failed(static, out, np.zeros(b, bool), x0, starts, goals, dur)
+        return out
     root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
     out = dict(z=np.array(root.z), residual=np.array(root.residual), result=np.array(root.result),
                iterations=np.array(root.iterations), singular=np.array(singular), cost_straight=cost_s, peak_straight=peak_s)
     ok = (out["result"] == shooting.RESULTS.successful) & ~out["singular"]
     out["path"] = np.where(ok, 0, -1)
     _continue_failed(static, out, ok, x0, starts, goals, dur)
+    if static.config.collocation == "fallback":
+        _collocate_failed(static, out, out["path"] >= 0, x0, starts, goals, dur)
     return out
+
+
+def _collocation_first(static: _Static) -> bool:
+    mode = static.config.collocation
+    if mode not in ("spatial", "fallback", "never"):
+        raise ValueError(f"SingleShooting.collocation must be 'spatial', 'fallback' or 'never', got {mode!r}")
+    return mode != "never" and not static.system.value.planar
+
+
+def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:
+    """The collocation stage for the lanes not ``ok``, one after another (in place); the
+    multiple-shooting nodes of the lanes it solves go to ``out["nodes"]`` for the record."""
+    nodes = out.setdefault("nodes", {})
+    for i in np.flatnonzero(~np.asarray(ok)):
+        d = static.duration if dur is None else float(np.asarray(dur)[i])
+        r = solve_by_collocation(static, x0[i], starts[i], goals[i], d)
+        out["iterations"][i] += r["iterations"]
+        if r["result"] == shooting.RESULTS.successful:
+            out["z"][i], out["residual"][i], out["result"][i], out["path"][i] = r["z"], r["residual"], r["result"], 5
+            nodes[int(i)] = (r["y_nodes"], r["t_nodes"])
 
 
 def _continue_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:
@@ -498,6 +557,11 @@ def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_r
     config = static.config
     objective, cost_o, peak_o, pos_err, vel_err, traj = _finalize(x0, goals, jnp.asarray(out["z"]), static,
                                                                    goal_velocities, dur)
+    for i, (y_nodes, t_nodes) in out.get("nodes", {}).items():  # multiple-shooting lanes: segment by segment
+        d = static.duration if dur is None else jnp.asarray(dur)[i]
+        lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), static, d)
+        objective, cost_o, peak_o, pos_err, vel_err, traj = jax.tree.map(
+            lambda full, one: full.at[i].set(one), (objective, cost_o, peak_o, pos_err, vel_err, traj), lane)
     residual, result = out["residual"], out["result"]
     conv = (result == shooting.RESULTS.successful) & (residual <= config.root.tol) & (out["path"] >= 0) \
         & (np.asarray(pos_err) <= config.check_tol) & (np.asarray(vel_err) <= config.check_tol)

@@ -1,0 +1,426 @@
+"""Hermite-Simpson direct collocation of the optimal control problem, solved by SQP in JAX:
+the guess for multiple shooting where the straight line's costate guess fails (spec §6).
+
+Transcription (compressed Hermite-Simpson on ``N`` uniform intervals of length ``h``):
+states ``x_k`` and torques ``u_k`` at the nodes, torques ``um_k`` at the interval midpoints;
+the midpoint state is ``xm_k = (x_k + x_{k+1}) / 2 + h/8 (f_k - f_{k+1})`` with
+``f = ocp.dynamics`` (the same dynamics, wrench and cost as the shooting), and
+
+    min  sum_k h/6 (L(x_k, u_k) + 4 L(xm_k, um_k) + L(x_{k+1}, u_{k+1}))
+    s.t. x_{k+1} - x_k - h/6 (f_k + 4 f(xm_k, um_k) + f_{k+1}) = 0   (defects, k < N)
+         psi(x_N) = 0                                               (``ocp.terminal_function``)
+
+with ``x_0 = x0`` fixed.  Unknowns are ordered node by node, ``[x_0, u_0, um_0, x_1, ...]``
+(``x_0`` dropped), so interval ``k`` touches one contiguous slice of ``2 n_x + 3 n_u``
+unknowns and the constraint Jacobian and the Lagrangian's Hessian are assembled from
+per-interval blocks computed for all intervals at once (``vmap`` of ``jacfwd`` and
+``hessian``: exact second derivatives, by autodiff, as IPOPT gets them from CasADi).
+
+Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian;
+where the step's null-space part has too little curvature (``t^T W t < kappa |t|^2``, an
+inertia-free test) a multiple of the identity is added to ``W`` (zero is tried first at
+every iteration, as IPOPT does); steps are globalized by IPOPT's filter line
+search (equality constraints), with a second-order correction at the full step (against
+the Maratos effect).  On lemur4 an l1-merit backtracking search (tried first) converged
+from the straight line to a local optimum of cost 0.3164 (78 iterations), not the 0.1318
+that IPOPT's filter search reaches from the same guess: the merit function cut the long
+first steps into the opposite theta1/theta3 swing.  The KKT matrix is factored once per Hessian (``lu_factor``), dense: the
+constraint count sets the cost (lemur4, 100 intervals: 2,806 unknowns, 2,006 constraints).
+
+Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
+with IPOPT): with the Lagrangian ``J + mu^T c``, ``lam(t0) = d(J + mu^T c)/d x_0``,
+``nu`` = the multipliers of psi, and on interval ``k`` the costate at its midpoint is
+``-mu_k`` (the discrete adjoint; first order in ``h``).  :func:`trajectory_samples` gives
+states and costates at the nodes and midpoints for :func:`ffjax.multiple_shooting.node_guess`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
+
+from ffjax import ocp
+from ffjax.shooting import value_and_jacobian
+
+Array = jax.Array
+
+__all__ = ["Collocation", "COLLOCATION_RESULTS", "CollocationResult", "pack", "unpack", "guess_from_samples",
+           "constraints", "objective", "solve_collocation", "trajectory_samples"]
+
+
+class COLLOCATION_RESULTS:
+    """Result codes of :func:`solve_collocation` (``int`` inside jit)."""
+
+    successful = 0
+    max_steps_reached = 1
+    nonfinite = 2
+    line_search_failed = 3
+
+    names = {0: "successful", 1: "max_steps_reached", 2: "nonfinite", 3: "line_search_failed"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Collocation:
+    """Options (all static).  ``intervals``: uniform mesh intervals on ``[0, tf]``.
+    ``tol``: max ``|c|`` (defects in the state's units, psi in m and m/s);
+    ``stationarity_tol``: max ``|grad J + A^T mu|`` relative to the larger of
+    ``max |grad J|`` and ``max |A^T mu|``."""
+
+    intervals: int = 100
+    max_iterations: int = 200
+    tol: float = 1e-10
+    stationarity_tol: float = 1e-8
+    max_backtracks: int = 40
+    curvature: float = 1e-8  # kappa of the inertia-free test
+    max_regularizations: int = 14
+    filter_size: int = 64  # the last this many filter entries are kept
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CollocationResult:
+    w: Array  # the unknowns (``pack``)
+    mu: Array  # multipliers of the defects (N, n_x)
+    nu: Array  # multipliers of psi
+    lam0: Array  # costate at t0
+    cost: Array
+    max_violation: Array  # max |c|
+    stationarity: Array  # relative, as ``Collocation.stationarity_tol``
+    iterations: Array
+    result: Array  # COLLOCATION_RESULTS
+
+
+def _sizes(problem: ocp.Problem, intervals: int) -> tuple[int, int, int, int]:
+    nx, nu = problem.n_state, problem.system.n_joints
+    block = nx + 2 * nu
+    return nx, nu, block, intervals * block + nx + nu  # the last: length with x_0
+
+
+def pack(problem: ocp.Problem, x: Array, u: Array, um: Array) -> Array:
+    """Unknowns from node states (N+1, n_x), node torques (N+1, n_u), midpoint torques (N, n_u)."""
+    nx = problem.n_state
+    body = jnp.concatenate([x[:-1], u[:-1], um], axis=1).ravel()
+    return jnp.concatenate([body, x[-1], u[-1]])[nx:]
+
+
+def _extended(problem: ocp.Problem, w: Array) -> Array:
+    return jnp.concatenate([problem.x0.astype(w.dtype), w])
+
+
+def unpack(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array, Array]:
+    """``(x (N+1, n_x), u (N+1, n_u), um (N, n_u))``; ``x[0]`` is ``problem.x0``."""
+    nx, nu, block, _ = _sizes(problem, intervals)
+    ext = _extended(problem, w)
+    body = ext[: intervals * block].reshape(intervals, block)
+    tail = ext[intervals * block :]
+    x = jnp.concatenate([body[:, :nx], tail[None, :nx]])
+    u = jnp.concatenate([body[:, nx : nx + nu], tail[None, nx:]])
+    return x, u, body[:, nx + nu :]
+
+
+def guess_from_samples(problem: ocp.Problem, intervals: int, t: Array, x: Array, u: Array) -> Array:
+    """Unknowns from trajectory samples (sorted ``t`` (S,), repeated times allowed; ``x``
+    (S, n_x), ``u`` (S, n_u)), linearly interpolated to the nodes and midpoints."""
+    tn = jnp.linspace(0.0, problem.duration, intervals + 1)
+    tm = 0.5 * (tn[1:] + tn[:-1])
+    interp = jax.vmap(lambda tt, col: jnp.interp(tt, t, col), in_axes=(None, 1), out_axes=1)
+    return pack(problem, interp(tn, x), interp(tn, u), interp(tm, u))
+
+
+def _interval(problem: ocp.Problem, h, t, v: Array) -> tuple[Array, Array]:
+    """``(defect (n_x,), cost)`` of the interval starting at ``t`` from its slice
+    ``v = [x_k, u_k, um_k, x_{k+1}, u_{k+1}]``."""
+    nx, nu = problem.n_state, problem.system.n_joints
+    xk, uk, umk = v[:nx], v[nx : nx + nu], v[nx + nu : nx + 2 * nu]
+    xk1, uk1 = v[nx + 2 * nu : 2 * nx + 2 * nu], v[2 * nx + 2 * nu :]
+    sys = problem.system
+    fk, fk1 = ocp.dynamics(problem, xk, uk, t), ocp.dynamics(problem, xk1, uk1, t + h)
+    xm = 0.5 * (xk + xk1) + h / 8 * (fk - fk1)
+    fm = ocp.dynamics(problem, xm, umk, t + h / 2)
+    defect = xk1 - xk - h / 6 * (fk + 4 * fm + fk1)
+    cost = h / 6 * (problem.cost(xk, uk, t, sys) + 4 * problem.cost(xm, umk, t + h / 2, sys)
+                    + problem.cost(xk1, uk1, t + h, sys))
+    return defect, cost
+
+
+def _slices(problem: ocp.Problem, intervals: int) -> Array:
+    """Index of interval k's slice in the extended unknowns (N, 2 n_x + 3 n_u)."""
+    nx, nu, block, _ = _sizes(problem, intervals)
+    return jnp.arange(intervals)[:, None] * block + jnp.arange(2 * nx + 3 * nu)[None, :]
+
+
+def _mesh(problem: ocp.Problem, intervals: int) -> tuple[Array, Array]:
+    h = problem.duration / intervals
+    return h, jnp.arange(intervals) * h
+
+
+def _intervals(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array]:
+    h, t = _mesh(problem, intervals)
+    v = _extended(problem, w)[_slices(problem, intervals)]
+    return jax.vmap(lambda tk, vk: _interval(problem, h, tk, vk))(t, v)
+
+
+def _final_state(problem: ocp.Problem, w: Array, intervals: int) -> Array:
+    nx, _, block, _ = _sizes(problem, intervals)
+    return _extended(problem, w)[intervals * block : intervals * block + nx]
+
+
+def constraints(problem: ocp.Problem, w: Array, intervals: int) -> Array:
+    """``c(w) = [defects (N n_x), psi(x_N)]``."""
+    return _objective_and_constraints(problem, w, intervals)[1]
+
+
+def objective(problem: ocp.Problem, w: Array, intervals: int) -> Array:
+    """The Simpson-rule cost ``J(w)``."""
+    return _objective_and_constraints(problem, w, intervals)[0]
+
+
+def _first_derivatives(problem: ocp.Problem, w: Array, intervals: int):
+    """Cost, its gradient, the constraints and their Jacobian over the extended unknowns
+    (with ``x_0``), assembled densely from per-interval blocks."""
+    nx, _, block, n_ext = _sizes(problem, intervals)
+    h, t = _mesh(problem, intervals)
+    idx = _slices(problem, intervals)
+    v = _extended(problem, w)[idx]
+
+    def local(tk, vk):
+        def stacked(vv):
+            defect, cost = _interval(problem, h, tk, vv)
+            return jnp.concatenate([defect, cost[None]])
+
+        val, jac = value_and_jacobian(stacked, vk)
+        return val[:nx], val[nx], jac[:nx], jac[nx]
+
+    defect, cost, jac, grad = jax.vmap(local)(t, v)
+    fin = slice(intervals * block, intervals * block + nx)
+    x_n = _extended(problem, w)[fin]
+    psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
+    psi, dpsi = psi_fn(x_n), jax.jacfwd(psi_fn)(x_n)
+    g = jnp.zeros(n_ext, w.dtype).at[idx].add(grad)
+    n_def = intervals * nx
+    rows = jnp.arange(n_def).reshape(intervals, nx)
+    a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
+    a = a.at[n_def:, fin].set(dpsi)
+    return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a
+
+
+# Relative step of the central differences of the autodiff gradient that give the
+# per-interval Hessians (error about 1e-10 relative on planar2).  Exact second derivatives
+# (``jax.hessian`` of an interval) took 59 s to compile for planar2 (one interval) against
+# 23 s for these differences (vmapped over the intervals), 2-core CPU, jax 0.10.2.
+HESSIAN_STEP = 6e-6
+
+
+def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int) -> Array:
+    """Hessian of ``J + sum_k mu_k^T defect_k + nu^T psi`` over the extended unknowns:
+    central differences of the autodiff gradient per interval (``HESSIAN_STEP``), psi's
+    term by ``jax.hessian``."""
+    nx, _, block, n_ext = _sizes(problem, intervals)
+    h, t = _mesh(problem, intervals)
+    idx = _slices(problem, intervals)
+    v = _extended(problem, w)[idx]
+
+    def local(tk, vk, mk):
+        def lagrangian(vv):
+            defect, cost = _interval(problem, h, tk, vv)
+            return cost + jnp.dot(mk, defect)
+
+        grad = jax.grad(lagrangian)
+        eps = HESSIAN_STEP * jnp.maximum(1.0, jnp.abs(vk))
+        rows = jax.vmap(lambda e: grad(vk + e) - grad(vk - e))(jnp.diag(eps)) / (2.0 * eps[:, None])
+        return 0.5 * (rows + rows.T)
+
+    hess = jax.vmap(local)(t, v, mu)
+    fin = slice(intervals * block, intervals * block + nx)
+    x_n = _extended(problem, w)[fin]
+    hpsi = jax.hessian(lambda xx: jnp.dot(nu, ocp.terminal_function(problem, xx)))(x_n)
+    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(hess)
+    return hl.at[fin, fin].add(hpsi)
+
+
+def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array]:
+    defects, costs = _intervals(problem, w, intervals)
+    psi = ocp.terminal_function(problem, _final_state(problem, w, intervals))
+    return jnp.sum(costs), jnp.concatenate([defects.ravel(), psi])
+
+
+def _armijo(phi, phi0, alpha, slope):
+    """Sufficient decrease of the l1 merit (a non-finite value is rejected)."""
+    return jnp.isfinite(phi) & (phi <= phi0 + 1e-4 * alpha * slope)
+
+
+def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Collocation()) -> CollocationResult:
+    """SQP from the unknowns ``w0`` (:func:`pack`, :func:`guess_from_samples`).  Jittable and
+    vmappable over pairs (every lane keeps its own result code and iteration count)."""
+    n_int = options.intervals
+    if not (isinstance(n_int, int) and n_int >= 1):
+        raise ValueError(f"Collocation.intervals must be an integer >= 1, got {n_int!r}")
+    nx = problem.n_state
+    expected = _sizes(problem, n_int)[3] - nx
+    if jnp.shape(w0) != (expected,):
+        raise ValueError(f"unknowns w0 must have shape ({expected},) for {n_int} intervals, got {jnp.shape(w0)}")
+    n_w = w0.shape[0]
+    n_def = n_int * nx
+
+    def split(lmb):
+        return lmb[:n_def].reshape(n_int, nx), lmb[n_def:]
+
+    def kkt_step(g, c, a, hl, delta_prev):
+        """Newton step ``d`` and new multipliers, with ``W = hl + delta I``: ``delta = 0``
+        first, as IPOPT; when the step's tangential part ``t`` (its projection on the null
+        space of ``A``) has too little curvature, ``t^T W t < kappa |t|^2``, ``delta`` grows
+        from ``delta_prev / 3`` by 8x (the inertia-free test: the null-space curvature is
+        what must be positive; the normal part restores feasibility and may have any).
+        Also returns the LU factors for the second-order correction."""
+        n_c = c.shape[0]
+        eye = jnp.eye(n_w, dtype=g.dtype)
+        scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
+        normal = cho_factor(a @ a.T)
+
+        def attempt(delta):
+            kkt = jnp.block([[hl + delta * eye, a.T], [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
+            lu = lu_factor(kkt)
+            sol = lu_solve(lu, -jnp.concatenate([g, c]))
+            d = sol[:n_w]
+            t = d - a.T @ cho_solve(normal, a @ d)
+            curv = t @ (hl @ t) + delta * (t @ t)
+            ok = jnp.all(jnp.isfinite(sol)) & (curv >= options.curvature * scale * (t @ t))
+            return lu, sol, ok
+
+        def cond(s):
+            return (~s[3]) & (s[4] < options.max_regularizations)
+
+        def body(s):
+            delta = jnp.where(s[0] == 0.0, jnp.maximum(delta_prev / 3.0, 1e-8 * scale), 8.0 * s[0])
+            lu, sol, ok = attempt(delta)
+            return delta, lu, sol, ok, s[4] + 1
+
+        zero = jnp.zeros((), g.dtype)
+        lu, sol, ok = attempt(zero)
+        delta, lu, sol, ok, _ = jax.lax.while_loop(cond, body, (zero, lu, sol, ok, 0))
+        return sol[:n_w], sol[n_w:], lu, delta
+
+    def in_filter(filt, theta, phi):
+        return jnp.any((theta >= filt[0]) & (phi >= filt[1]))
+
+    def move(w, lmb, delta_prev, filt, n_filt, bounds, m):
+        """One SQP step with the filter line search of Waechter and Biegler (IPOPT, equality
+        constraints only): a trial point is acceptable when it is not dominated by the
+        filter and makes enough progress in either the infeasibility ``theta = |c|_1`` or
+        the cost; near feasibility a descent step must pass Armijo on the cost instead
+        (an "f-type" step, which leaves the filter unchanged).  The first trial of a step
+        that does not lower ``theta`` is the second-order correction of the full step."""
+        cost, g, c, a = m
+        theta_max, theta_min = bounds
+        hl = _lagrangian_hessian(problem, w, *split(lmb), n_int)[nx:, nx:]
+        d, lmb_new, lu, delta = kkt_step(g, c, a, hl, delta_prev)
+        theta = jnp.sum(jnp.abs(c))
+        slope = g @ d
+        w_full = w + d
+        j_full, c_full = _objective_and_constraints(problem, w_full, n_int)
+        w_soc = w_full + lu_solve(lu, jnp.concatenate([jnp.zeros(n_w, w.dtype), -c_full]))[:n_w]
+
+        def judge(j_t, c_t, alpha):
+            th_t = jnp.sum(jnp.abs(c_t))
+            ok_shape = jnp.isfinite(j_t) & jnp.isfinite(th_t) & (th_t <= theta_max) & ~in_filter(filt, th_t, j_t)
+            switching = (slope < 0) & (alpha * (-slope) ** 2.3 > theta**1.1) & (theta <= theta_min)
+            armijo = j_t <= cost + 1e-4 * alpha * slope
+            progress = (th_t <= (1 - 1e-5) * theta) | (j_t <= cost - 1e-5 * theta)
+            ok = ok_shape & jnp.where(switching, armijo, progress)
+            return ok, ok & ~switching  # accepted, augment the filter
+
+        ok_full, aug_full = judge(j_full, c_full, 1.0)
+        use_soc = ~ok_full & (jnp.sum(jnp.abs(c_full)) >= theta)
+
+        # Trials: 0 the second-order correction (when use_soc), then w + d / 2^i, i = 1, 2, ...
+        def trial_point(i):
+            return jnp.where(i == 0, w_soc, w + 0.5**i * d), jnp.where(i == 0, 1.0, 0.5**i)
+
+        def search_cond(s):
+            return ~s[1] & (s[0] <= options.max_backtracks)
+
+        def search_body(s):
+            point, alpha = trial_point(s[0])
+            ok, aug = judge(*_objective_and_constraints(problem, point, n_int), alpha)
+            return s[0] + 1, ok, aug
+
+        n_trials, ok_search, aug_search = jax.lax.cond(
+            ok_full, lambda: (1, True, aug_full),
+            lambda: jax.lax.while_loop(search_cond, search_body, (jnp.where(use_soc, 0, 1), False, False)))
+        point, alpha = trial_point(n_trials - 1)
+        accepted = ok_full | ok_search
+        w_next = jnp.where(ok_full, w_full, jnp.where(ok_search, point, w))  # a failed search keeps w
+        alpha = jnp.where(ok_full, 1.0, jnp.where(ok_search, alpha, 0.0))
+        augment = jnp.where(ok_full, aug_full, aug_search) & accepted
+        slot = n_filt % filt.shape[1]
+        entry = jnp.stack([(1 - 1e-5) * theta, cost - 1e-5 * theta])
+        filt = jnp.where(augment, filt.at[:, slot].set(entry), filt)
+        return w_next, lmb + alpha * (lmb_new - lmb), delta, filt, n_filt + augment.astype(n_filt.dtype), accepted
+
+    def body(state):
+        """Measure the iterate; stop (converged, out of iterations, non-finite) or move.
+        The first multipliers are the least-squares ones, ``argmin |grad J + A^T lmb|``."""
+        w, lmb, delta, filt, n_filt, bounds, it, _, _ = state
+        cost, g, c, a = _first_derivatives(problem, w, n_int)
+        g, a = g[nx:], a[:, nx:]
+        theta = jnp.sum(jnp.abs(c))
+        lmb, bounds = jax.lax.cond(it == 0, lambda: (-cho_solve(cho_factor(a @ a.T), a @ g),
+                                                     (1e4 * jnp.maximum(1.0, theta), 1e-4 * jnp.maximum(1.0, theta))),
+                                   lambda: (lmb, bounds))
+        atl = a.T @ lmb
+        viol = jnp.max(jnp.abs(c))
+        stat = jnp.max(jnp.abs(g + atl)) / jnp.maximum(jnp.maximum(jnp.max(jnp.abs(g)), jnp.max(jnp.abs(atl))), 1e-300)
+        finite = jnp.isfinite(viol) & jnp.isfinite(stat) & jnp.all(jnp.isfinite(w))
+        converged = (viol <= options.tol) & (stat <= options.stationarity_tol)
+        stop = converged | ~finite | (it >= options.max_iterations)
+        w, lmb, delta, filt, n_filt, accepted = jax.lax.cond(
+            stop, lambda: (w, lmb, delta, filt, n_filt, True),
+            lambda: move(w, lmb, delta, filt, n_filt, bounds, (cost, g, c, a)))
+        result = jnp.where(converged, COLLOCATION_RESULTS.successful,
+                           jnp.where(~finite, COLLOCATION_RESULTS.nonfinite,
+                                     jnp.where(it >= options.max_iterations, COLLOCATION_RESULTS.max_steps_reached,
+                                               jnp.where(accepted, -1, COLLOCATION_RESULTS.line_search_failed))))
+        return w, lmb, delta, filt, n_filt, bounds, it + jnp.where(stop, 0, 1), result, (cost, viol, stat)
+
+    zero = jnp.zeros((), w0.dtype)
+    lmb0 = jnp.zeros(n_def + problem.n_terminal, w0.dtype)
+    filt = jnp.full((2, options.filter_size), jnp.inf, w0.dtype)
+    state = (w0, lmb0, zero, filt, jnp.zeros((), jnp.int32), (zero, zero), jnp.zeros((), jnp.int32), jnp.asarray(-1),
+             (zero, zero, zero))
+    w, lmb, *_, it, result, (cost, viol, stat) = jax.lax.while_loop(lambda s: s[7] < 0, body, state)
+    mu, nu = split(lmb)
+    lam0 = jax.grad(lambda x0: _lagrangian_head(problem, x0, w, mu[0], n_int))(problem.x0.astype(w.dtype))
+    return CollocationResult(w=w, mu=mu, nu=nu, lam0=lam0, cost=cost, max_violation=viol, stationarity=stat,
+                             iterations=it, result=result)
+
+
+def _lagrangian_head(problem: ocp.Problem, x0: Array, w: Array, mu0: Array, intervals: int) -> Array:
+    """``cost_0 + mu_0^T defect_0`` as a function of ``x_0`` (the only terms that hold it)."""
+    h, _ = _mesh(problem, intervals)
+    v = jnp.concatenate([x0, w])[_slices(problem, intervals)[0]]
+    defect, cost = _interval(problem, h, jnp.zeros((), w.dtype), v)
+    return cost + jnp.dot(mu0, defect)
+
+
+def trajectory_samples(problem: ocp.Problem, res: CollocationResult, intervals: int):
+    """``(t, x, lam)`` at ``0``, the midpoints, the inner nodes and ``tf`` (sorted), for
+    :func:`ffjax.multiple_shooting.node_guess`: states of the collocation (midpoint states
+    from the Hermite interpolant), costates ``lam(t0)``, ``-mu_k`` at the midpoints and
+    ``(d psi/dx)^T nu`` at ``tf``, linear in between (node costates are interpolated)."""
+    x, u, um = unpack(problem, res.w, intervals)
+    h, t0 = _mesh(problem, intervals)
+    f = jax.vmap(lambda xx, uu, tt: ocp.dynamics(problem, xx, uu, tt))(x, u, jnp.concatenate([t0, t0[-1:] + h]))
+    xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
+    tm = t0 + h / 2
+    lam_f = ocp.transversality(problem, x[-1], res.nu)
+    t_lam = jnp.concatenate([jnp.zeros(1, x.dtype), tm, jnp.reshape(problem.duration, (1,)).astype(x.dtype)])
+    lam_s = jnp.concatenate([res.lam0[None], -res.mu, lam_f[None]])
+    t_all = jnp.concatenate([t0, t0[-1:] + h, tm])
+    order = jnp.argsort(t_all)
+    t_all = t_all[order]
+    x_all = jnp.concatenate([x, xm])[order]
+    lam_all = jax.vmap(lambda col: jnp.interp(t_all, t_lam, col), in_axes=1, out_axes=1)(lam_s)
+    return t_all, x_all, lam_all

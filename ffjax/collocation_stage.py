@@ -1,0 +1,182 @@
+"""The last robust stage of ``ffjax.solve``: direct collocation, then graded multiple shooting.
+
+For the pairs that single shooting from the straight line and the continuation in the goal
+cannot do (lemur4: spec §6; planar2 pairs whose straight line is dynamically singular), and
+for every pair of a spatial system when ``SingleShooting.start`` is ``"auto"``:
+
+1. the Hermite-Simpson collocation (:mod:`ffjax.collocation`) from the straight line;
+   for a singular straight line, from the straight line to the farthest regular point on
+   the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
+   interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
+   infeasible guess);
+   for a redundant arm (lemur4) also from the straight line plus self-motions of the arm
+   (``CollocationStage.self_motion``), keeping the cheapest collocation: on the lemur4
+   paper case Newton from the straight line converges (6 SQP iterations) to a local
+   optimum of cost 0.3164, while the optimum (0.1318) swings theta1 and theta3 in opposite
+   directions, a self-motion about the nearly aligned axes of joints 1 and 3 (spec §6);
+2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
+   of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
+   the collocation's trajectory on uniform nodes);
+3. multiple shooting with forward-difference Jacobians (``multiple_root``), then, where
+   it has not converged, with the exact forward-mode Jacobian (``exact_root``) from its
+   last iterate: on lemur4 the differences stall at about 2e-8 (README).
+
+Pairs run one after another (each is a dense KKT system of a few thousand unknowns and a
+multiple-shooting system of about 1,600), every stage compiled once per system and options.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ffjax import collocation as co
+from ffjax import multiple_shooting as ms
+from ffjax import shooting
+from ffjax.generalized_jacobian import task_jacobian
+from ffjax.ik import inverse_kinematics
+from ffjax.reference import straight_line
+
+Array = jax.Array
+log = logging.getLogger(__name__)
+
+SUBGOALS = (1.0, 0.5, 0.25, 0.125)  # fractions of the way for the guess's straight line
+GUESSES = tuple(f"straight_line_{f:g}" for f in SUBGOALS) + ("joint_interpolation",)
+
+
+@dataclasses.dataclass(frozen=True)
+class CollocationStage:
+    """Options of the stage (static).  ``steps`` of multiple shooting is the solve's
+    ``SingleShooting.steps`` (a multiple of ``segments``)."""
+
+    collocation: co.Collocation = co.Collocation()
+    segments: int = 40
+    # Redundant arms (more joints than task coordinates): further starts with a self-motion
+    # (the null space of the generalized Jacobian) of these amplitudes (rad, reached at tf)
+    # added to the straight line; the collocation of lowest cost wins.
+    self_motion: tuple = (0.5, -0.5, 1.0, -1.0)
+    multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
+        initial_damping=1e-6, line_search=False, max_iterations=80)
+    exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
+        initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False)
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, duration: Array):
+    """Collocation unknowns from the straight line, else from its first regular sub-line
+    (``SUBGOALS``), else from the joint-space interpolation to ``theta_goal`` (the inverse
+    kinematics of the goal; satellite held, zero torques).  Returns ``(w0, kind)`` with
+    ``kind`` the index of the sub-line used, or ``len(SUBGOALS)`` for the interpolation."""
+    p = static.problem(x0, goal, duration=duration)
+    n_int = static.config.collocation_stage.collocation.intervals
+    nq, nb = p.system.n_q, p.system.n_base
+    t = jnp.linspace(0.0, p.duration, 2 * n_int + 1)
+    tau = t / p.duration
+    s, sd = 3 * tau**2 - 2 * tau**3, 6 * tau * (1 - tau) / p.duration
+    dq = jnp.concatenate([jnp.zeros(nb, x0.dtype), theta_goal - p.x0[nb:nq]])
+    q = p.x0[None, :nq] + s[:, None] * dq[None]
+    best = co.guess_from_samples(p, n_int, t, jnp.concatenate([q, sd[:, None] * dq[None]], axis=1),
+                                 jnp.zeros((t.shape[0], p.system.n_joints), x0.dtype))
+    kind = jnp.asarray(len(SUBGOALS))
+    for i, frac in reversed(list(enumerate(SUBGOALS))):  # the longest regular sub-line wins
+        ref = straight_line(p.system, p.x0[:nq], start, start + frac * (goal - start), p.duration,
+                            steps=static.config.reference_steps)
+        w = co.guess_from_samples(p, n_int, ref.t, jnp.concatenate([ref.q, ref.qd], axis=1), ref.u)
+        usable = ~ref.singular & jnp.all(jnp.isfinite(w))
+        best, kind = jnp.where(usable, w, best), jnp.where(usable, i, kind)
+    return best, kind
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _self_motion_guess(x0: Array, start: Array, goal: Array, amplitude: Array, static, duration: Array):
+    """The straight line plus the self-motion ``amplitude * s(t) * n(q(t))``: ``n`` the unit
+    null vector of the task Jacobian ``J*`` along the line (sign kept continuous), ``s``
+    the quintic smooth step from 0 at t0 to 1 at tf; the satellite and the torques of the
+    line are kept (the SQP repairs the defects)."""
+    p = static.problem(x0, goal, duration=duration)
+    n_int = static.config.collocation_stage.collocation.intervals
+    sys = p.system
+    nq, nb = sys.n_q, sys.n_base
+    ref = straight_line(sys, p.x0[:nq], start, goal, p.duration, steps=static.config.reference_steps)
+    null = jax.vmap(lambda q: jnp.linalg.svd(task_jacobian(sys, q))[2][-1])(ref.q)
+    null = null * jnp.sign(null @ null[0])[:, None]
+    tau = ref.t / p.duration
+    smooth, smooth_dot = tau**3 * (10 - 15 * tau + 6 * tau**2), 30 * tau**2 * (1 - tau) ** 2 / p.duration
+    q = ref.q.at[:, nb:].add(amplitude * smooth[:, None] * null)
+    qd = ref.qd.at[:, nb:].add(amplitude * smooth_dot[:, None] * null)
+    return co.guess_from_samples(p, n_int, ref.t, jnp.concatenate([q, qd], axis=1), ref.u)
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _collocate(x0: Array, goal: Array, w0: Array, static, duration: Array):
+    """SQP, then the graded multiple-shooting unknowns and node fractions."""
+    stage = static.config.collocation_stage
+    p = static.problem(x0, goal, duration=duration)
+    res = co.solve_collocation(p, w0, stage.collocation)
+    t, x, lam = co.trajectory_samples(p, res, stage.collocation.intervals)
+    k, steps = stage.segments, static.config.steps
+    z_uniform = ms.node_guess(p, t, x, lam, res.nu, k)
+    fractions = ms.graded_fractions(p, z_uniform, k, steps)
+    return res, ms.node_guess(p, t, x, lam, res.nu, k, fractions), fractions
+
+
+@functools.partial(jax.jit, static_argnames=("static", "exact"))
+def _multiple_shooting(x0: Array, goal: Array, z0: Array, fractions: Array, static, duration: Array, exact: bool):
+    stage = static.config.collocation_stage
+    p = static.problem(x0, goal, duration=duration)
+    root = stage.exact_root if exact else stage.multiple_root
+    return ms.solve_multiple_shooting(p, z0, stage.segments, static.config.steps, root, fractions)
+
+
+def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.ndarray, duration: float) -> dict:
+    """One pair through the stage: ``z`` (single-shooting unknowns ``[lam(t0), nu]``),
+    ``y_nodes`` (K, 2 n_x) and ``t_nodes`` (K + 1,) for the record, ``residual``,
+    ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus Levenberg-Marquardt) and
+    the collocation's own result and cost."""
+    stage = static.config.collocation_stage
+    d = jnp.asarray(duration, jnp.float64)
+    theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
+    w0, kind = _guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), theta_goal, static, d)
+    res, z0, fractions = _collocate(jnp.asarray(x0), jnp.asarray(goal), w0, static, d)
+    iterations = int(res.iterations)
+    guess = GUESSES[int(kind)]
+    starts = []
+    system = static.system.value
+    if system.n_joints > system.n_task and int(kind) == 0:  # redundant arm, regular straight line
+        for a in stage.self_motion:
+            w_a = _self_motion_guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), jnp.asarray(float(a)),
+                                     static, d)
+            r_a = _collocate(jnp.asarray(x0), jnp.asarray(goal), w_a, static, d)
+            iterations += int(r_a[0].iterations)
+            ok_a = int(r_a[0].result) == co.COLLOCATION_RESULTS.successful
+            starts.append(dict(self_motion=float(a), result=co.COLLOCATION_RESULTS.names[int(r_a[0].result)],
+                               cost=float(r_a[0].cost)))
+            if ok_a and (int(res.result) != co.COLLOCATION_RESULTS.successful or float(r_a[0].cost) < float(res.cost)):
+                (res, z0, fractions), guess = r_a, f"self_motion_{float(a):g}"
+    out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
+               guess=guess, self_motion_starts=starts)
+    log.info("collocation: %s from %s (cost %.6g); other starts %s", out["collocation_result"], guess, float(res.cost),
+             starts)
+    root = None
+    if int(res.result) == co.COLLOCATION_RESULTS.successful:
+        root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, static, d, exact=False)
+        iterations += int(root.iterations)
+        if int(root.result) != shooting.RESULTS.successful and bool(jnp.all(jnp.isfinite(root.z))):
+            root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), root.z, fractions, static, d, exact=True)
+            iterations += int(root.iterations)
+        log.info("multiple shooting: %s, residual %.3g, %d iterations in all", shooting.RESULTS.names[int(root.result)],
+                 float(root.residual), iterations)
+    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
+    if root is None:
+        nz = p.n_state + p.n_terminal
+        return dict(out, z=np.full(nz, np.nan), y_nodes=None, t_nodes=None, residual=np.nan,
+                    result=shooting.RESULTS.nonfinite, iterations=iterations)
+    nodes, _ = ms.unknowns_to_nodes(p, root.z, stage.segments)
+    return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, root.z, stage.segments)), y_nodes=np.asarray(nodes),
+                t_nodes=np.asarray(ms.node_times(p, stage.segments, fractions)), residual=float(root.residual),
+                result=int(root.result), iterations=iterations)

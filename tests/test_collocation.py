@@ -1,0 +1,108 @@
+"""Hermite-Simpson collocation (SQP) agrees with the PMP extremal and gives its costates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ffjax import collocation as co
+from ffjax import collocation_stage as cs
+from ffjax import multiple_shooting as ms
+from ffjax import shooting
+from ffjax import solution as fs
+from ffjax.constant import Constant
+from ffjax.ik import inverse_kinematics
+from ffjax.ocp import torque_norm
+from ffjax.system import planar2
+
+# Module fixtures compile once: keep this file on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("collocation")
+
+SYSTEM = planar2()
+START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
+STEPS, INTERVALS, SEGMENTS = 100, 20, 10
+# The solve's options; the stage's compiled functions are shared by the tests and the solve.
+CONFIG = fs.SingleShooting(steps=STEPS, reference_steps=50, collocation="fallback",
+                           collocation_stage=cs.CollocationStage(collocation=co.Collocation(intervals=INTERVALS),
+                                                                 segments=SEGMENTS))
+STATIC = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, CONFIG)
+# Random pairs of the 30-pair study (seed 0) whose straight line is dynamically singular:
+# the first has a regular sub-line for the guess, the second none (joint interpolation).
+SINGULAR = np.array([[0.7821770123928726, 0.3618720282583222, 0.42458411436171684, 0.20991658131711746],
+                     [0.4169918026872778, 0.27456996589973837, 0.8023746488161783, 0.5883137069445501]])
+
+
+@pytest.fixture(scope="module")
+def solved():
+    sol = fs.solve(SYSTEM, START, GOAL, 4.0, solver=CONFIG)
+    assert bool(sol.converged) and fs.PATHS[int(sol.path)] == "single_shooting"
+    x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]
+    p = fs.make_problem(SYSTEM, jnp.asarray(x0), jnp.asarray(GOAL), 4.0)
+    d = jnp.asarray(4.0)
+    w0, kind = cs._guess(p.x0, jnp.asarray(START), p.goal, jnp.asarray(inverse_kinematics(SYSTEM, GOAL)), STATIC, d)
+    assert cs.GUESSES[int(kind)] == "straight_line_1"
+    res, z_graded, fractions = cs._collocate(p.x0, p.goal, w0, STATIC, d)
+    return p, sol, res, (z_graded, fractions)
+
+
+def test_sqp_converges_to_a_kkt_point(solved):
+    p, _, res, _ = solved
+    assert int(res.result) == co.COLLOCATION_RESULTS.successful
+    c = co.constraints(p, res.w, INTERVALS)
+    assert float(jnp.max(jnp.abs(c))) <= 1e-10
+    # Stationarity of J + lmb^T c by reverse mode through the plain functions, independent
+    # of the dense per-interval assembly the solver uses.
+    lmb = jnp.concatenate([res.mu.ravel(), res.nu])
+    grad_j = jax.grad(lambda w: co.objective(p, w, INTERVALS))(res.w)
+    grad_l = jax.grad(lambda w: co.objective(p, w, INTERVALS) + lmb @ co.constraints(p, w, INTERVALS))(res.w)
+    assert float(jnp.max(jnp.abs(grad_l))) <= 1e-7 * float(jnp.max(jnp.abs(grad_j)))
+
+
+def test_cost_matches_the_extremal(solved):
+    _, sol, res, _ = solved
+    # Hermite-Simpson is fourth order: 20 intervals are within 2.5e-7 relative (measured).
+    assert abs(float(res.cost) - float(sol.cost_optimal)) <= 1e-5 * float(sol.cost_optimal)
+
+
+def test_multipliers_are_the_costates(solved):
+    p, sol, res, _ = solved
+    z_col = jnp.concatenate([res.lam0, res.nu])
+    z_star = jnp.asarray(sol.unknowns)
+    assert float(jnp.max(jnp.abs(z_col - z_star))) <= 1e-4 * float(jnp.max(jnp.abs(z_star)))
+    root = jax.jit(lambda z: shooting.solve_shooting(p, z, STEPS, shooting.LevenbergMarquardt()))(z_col)
+    assert int(root.result) == shooting.RESULTS.successful and int(root.iterations) <= 2
+
+
+def test_graded_multiple_shooting_from_the_collocation(solved):
+    p, sol, res, (z0, fractions) = solved
+    t, _, _ = co.trajectory_samples(p, res, INTERVALS)
+    assert bool(jnp.all(jnp.diff(t) >= 0))
+    assert bool(jnp.all(jnp.diff(fractions) > 0)) and float(fractions[0]) == 0.0 and float(fractions[-1]) == 1.0
+    root = cs._multiple_shooting(p.x0, p.goal, z0, fractions, STATIC, jnp.asarray(4.0), exact=False)
+    assert int(root.result) == shooting.RESULTS.successful and int(root.iterations) <= 6
+    z_ss = ms.single_shooting_unknowns(p, root.z, SEGMENTS)
+    z_star = jnp.asarray(sol.unknowns)
+    assert float(jnp.max(jnp.abs(z_ss - z_star))) <= 1e-7 * float(jnp.max(jnp.abs(z_star)))
+
+
+def test_wrong_shapes_are_refused(solved):
+    p, _, res, _ = solved
+    with pytest.raises(ValueError, match="unknowns"):
+        co.solve_collocation(p, res.w[:-1], co.Collocation(intervals=INTERVALS))
+    with pytest.raises(ValueError, match="intervals"):
+        co.solve_collocation(p, res.w, co.Collocation(intervals=0))
+
+
+def test_solve_reaches_singular_straight_lines(solved):
+    """The pairs single shooting and the continuation cannot start (no straight line) are
+    solved by the collocation stage, and the solve's own checks (residual, open-loop
+    replay from x0 by another integration) pass."""
+    sol = fs.solve(SYSTEM, SINGULAR[:, :2], SINGULAR[:, 2:], 4.0, solver=CONFIG)
+    assert np.all(np.asarray(sol.reference_singular))
+    for rec in sol.to_dicts():
+        assert rec["converged"] and rec["path"] == "collocation" and rec["reduction"] is None
+        assert rec["residual"] <= CONFIG.root.tol and rec["openloop_position_error"] <= CONFIG.check_tol
+    # The recorded trajectory starts at x0 and ends at the goal, at rest.
+    traj = sol.trajectory
+    np.testing.assert_allclose(np.asarray(traj.ee_position[:, -1]), SINGULAR[:, 2:], atol=1e-8)
+    assert float(np.max(np.abs(np.asarray(traj.ee_velocity[:, -1])))) <= 1e-8
