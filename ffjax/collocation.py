@@ -43,6 +43,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 
 from ffjax import ocp
+from ffjax.direct import DIRECT_RESULTS
 from ffjax.shooting import value_and_jacobian
 
 Array = jax.Array
@@ -51,15 +52,9 @@ __all__ = ["Collocation", "COLLOCATION_RESULTS", "CollocationResult", "pack", "u
            "constraints", "objective", "solve_collocation", "trajectory_samples"]
 
 
-class COLLOCATION_RESULTS:
-    """Result codes of :func:`solve_collocation` (``int`` inside jit)."""
-
-    successful = 0
-    max_steps_reached = 1
-    nonfinite = 2
-    line_search_failed = 3
-
-    names = {0: "successful", 1: "max_steps_reached", 2: "nonfinite", 3: "line_search_failed"}
+# Result codes of :func:`solve_collocation` (``int`` inside jit): the NLP codes of the
+# direct shooting method (successful, max_steps_reached, nonfinite, line_search_failed).
+COLLOCATION_RESULTS = DIRECT_RESULTS
 
 
 @dataclasses.dataclass(frozen=True)

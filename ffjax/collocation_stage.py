@@ -57,9 +57,10 @@ class CollocationStage:
     collocation: co.Collocation = co.Collocation()
     segments: int = 40
     # Redundant arms (more joints than task coordinates): further starts with a self-motion
-    # (the null space of the generalized Jacobian) of these amplitudes (rad, reached at tf)
-    # added to the straight line; the collocation of lowest cost wins.
-    self_motion: tuple = (0.5, -0.5, 1.0, -1.0)
+    # (the null space of the generalized Jacobian) added to the straight line, as
+    # (amplitude in rad reached at tf, onset as a fraction of tf); the collocation of lowest
+    # cost wins.
+    self_motion: tuple = ((-1.2, 0.5), (1.2, 0.5))
     multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
         initial_damping=1e-6, line_search=False, max_iterations=80)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
@@ -93,20 +94,22 @@ def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, dura
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
-def _self_motion_guess(x0: Array, start: Array, goal: Array, amplitude: Array, static, duration: Array):
+def _self_motion_guess(x0: Array, start: Array, goal: Array, amplitude: Array, onset: Array, static, duration: Array):
     """The straight line plus the self-motion ``amplitude * s(t) * n(q(t))``: ``n`` the unit
-    null vector of the task Jacobian ``J*`` along the line (sign kept continuous), ``s``
-    the quintic smooth step from 0 at t0 to 1 at tf; the satellite and the torques of the
-    line are kept (the SQP repairs the defects)."""
+    null vector of the task Jacobian ``J*`` along the line (sign kept continuous, first
+    joint's component positive at t0), ``s`` the quintic smooth step from 0 at
+    ``onset * tf`` to 1 at tf; the satellite and the torques of the line are kept (the SQP
+    repairs the defects)."""
     p = static.problem(x0, goal, duration=duration)
     n_int = static.config.collocation_stage.collocation.intervals
     sys = p.system
     nq, nb = sys.n_q, sys.n_base
     ref = straight_line(sys, p.x0[:nq], start, goal, p.duration, steps=static.config.reference_steps)
     null = jax.vmap(lambda q: jnp.linalg.svd(task_jacobian(sys, q))[2][-1])(ref.q)
-    null = null * jnp.sign(null @ null[0])[:, None]
-    tau = ref.t / p.duration
-    smooth, smooth_dot = tau**3 * (10 - 15 * tau + 6 * tau**2), 30 * tau**2 * (1 - tau) ** 2 / p.duration
+    null = null * (jnp.sign(null @ null[0]) * jnp.sign(null[0, 0]))[:, None]
+    tau = jnp.clip((ref.t / p.duration - onset) / (1.0 - onset), 0.0, 1.0)
+    smooth = tau**3 * (10 - 15 * tau + 6 * tau**2)
+    smooth_dot = 30 * tau**2 * (1 - tau) ** 2 / ((1.0 - onset) * p.duration)
     q = ref.q.at[:, nb:].add(amplitude * smooth[:, None] * null)
     qd = ref.qd.at[:, nb:].add(amplitude * smooth_dot[:, None] * null)
     return co.guess_from_samples(p, n_int, ref.t, jnp.concatenate([q, qd], axis=1), ref.u)
@@ -148,16 +151,16 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     starts = []
     system = static.system.value
     if system.n_joints > system.n_task and int(kind) == 0:  # redundant arm, regular straight line
-        for a in stage.self_motion:
+        for a, onset in stage.self_motion:
             w_a = _self_motion_guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), jnp.asarray(float(a)),
-                                     static, d)
+                                     jnp.asarray(float(onset)), static, d)
             r_a = _collocate(jnp.asarray(x0), jnp.asarray(goal), w_a, static, d)
             iterations += int(r_a[0].iterations)
             ok_a = int(r_a[0].result) == co.COLLOCATION_RESULTS.successful
-            starts.append(dict(self_motion=float(a), result=co.COLLOCATION_RESULTS.names[int(r_a[0].result)],
+            starts.append(dict(self_motion=float(a), onset=float(onset), result=co.COLLOCATION_RESULTS.names[int(r_a[0].result)],
                                cost=float(r_a[0].cost)))
             if ok_a and (int(res.result) != co.COLLOCATION_RESULTS.successful or float(r_a[0].cost) < float(res.cost)):
-                (res, z0, fractions), guess = r_a, f"self_motion_{float(a):g}"
+                (res, z0, fractions), guess = r_a, f"self_motion_{float(a):g}_from_{float(onset):g}"
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
                guess=guess, self_motion_starts=starts)
     log.info("collocation: %s from %s (cost %.6g); other starts %s", out["collocation_result"], guess, float(res.cost),

@@ -22,7 +22,8 @@ SYSTEM = planar2()
 START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
 STEPS, INTERVALS, SEGMENTS = 100, 20, 10
 # The solve's options; the stage's compiled functions are shared by the tests and the solve.
-CONFIG = fs.SingleShooting(steps=STEPS, reference_steps=50, collocation="fallback",
+# (robust=False: the singular pairs go from the fast path straight to the collocation stage.)
+CONFIG = fs.SingleShooting(steps=STEPS, reference_steps=50, robust=False, collocation="fallback",
                            collocation_stage=cs.CollocationStage(collocation=co.Collocation(intervals=INTERVALS),
                                                                  segments=SEGMENTS))
 STATIC = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, CONFIG)
@@ -69,8 +70,8 @@ def test_multipliers_are_the_costates(solved):
     z_col = jnp.concatenate([res.lam0, res.nu])
     z_star = jnp.asarray(sol.unknowns)
     assert float(jnp.max(jnp.abs(z_col - z_star))) <= 1e-4 * float(jnp.max(jnp.abs(z_star)))
-    root = jax.jit(lambda z: shooting.solve_shooting(p, z, STEPS, shooting.LevenbergMarquardt()))(z_col)
-    assert int(root.result) == shooting.RESULTS.successful and int(root.iterations) <= 2
+    root = fs._shoot(p.x0[None], p.goal[None], z_col[None], STATIC)  # the solve's own (compiled) fast path
+    assert int(root.result[0]) == shooting.RESULTS.successful and int(root.iterations[0]) <= 2
 
 
 def test_graded_multiple_shooting_from_the_collocation(solved):
