@@ -555,13 +555,18 @@ def _homotopy(static: _Static, paper: dict, x0, goals, goal_velocities, initial_
 def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_reference: bool = True) -> Solution:
     """Finalize the lanes and apply the converged test (spec §2)."""
     config = static.config
-    objective, cost_o, peak_o, pos_err, vel_err, traj = _finalize(x0, goals, jnp.asarray(out["z"]), static,
-                                                                   goal_velocities, dur)
-    for i, (y_nodes, t_nodes) in out.get("nodes", {}).items():  # multiple-shooting lanes: segment by segment
+    nodes = out.get("nodes", {})
+    lanes = {}
+    for i, (y_nodes, t_nodes) in nodes.items():  # multiple-shooting lanes: segment by segment
         d = static.duration if dur is None else jnp.asarray(dur)[i]
-        lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), static, d)
-        objective, cost_o, peak_o, pos_err, vel_err, traj = jax.tree.map(
-            lambda full, one: full.at[i].set(one), (objective, cost_o, peak_o, pos_err, vel_err, traj), lane)
+        lanes[i] = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), static, d)
+    if len(lanes) == x0.shape[0]:  # no single-shooting lane (lemur4's single-shooting record compiles for minutes)
+        record = jax.tree.map(lambda *one: jnp.stack(one), *(lanes[i] for i in range(x0.shape[0])))
+    else:
+        record = _finalize(x0, goals, jnp.asarray(out["z"]), static, goal_velocities, dur)
+        for i, lane in lanes.items():
+            record = jax.tree.map(lambda full, one: full.at[i].set(one), record, lane)
+    objective, cost_o, peak_o, pos_err, vel_err, traj = record
     residual, result = out["residual"], out["result"]
     conv = (result == shooting.RESULTS.successful) & (residual <= config.root.tol) & (out["path"] >= 0) \
         & (np.asarray(pos_err) <= config.check_tol) & (np.asarray(vel_err) <= config.check_tol)
