@@ -21,11 +21,13 @@ where the step's null-space part has too little curvature (``t^T W t < kappa |t|
 inertia-free test) a multiple of the identity is added to ``W`` (zero is tried first at
 every iteration, as IPOPT does); steps are globalized by IPOPT's filter line
 search (equality constraints), with a second-order correction at the full step (against
-the Maratos effect).  On lemur4 an l1-merit backtracking search (tried first) converged
-from the straight line to a local optimum of cost 0.3164 (78 iterations), not the 0.1318
-that IPOPT's filter search reaches from the same guess: the merit function cut the long
-first steps into the opposite theta1/theta3 swing.  The KKT matrix is factored once per Hessian (``lu_factor``), dense: the
-constraint count sets the cost (lemur4, 100 intervals: 2,806 unknowns, 2,006 constraints).
+the Maratos effect).  On the lemur4 paper case both this search and an l1-merit
+backtracking search (tried first; 78 iterations) converge from the straight line to a
+local optimum of cost 0.3164 (this one in 6 iterations), not the 0.1318 that IPOPT reaches
+on CasADi's separated form (accelerations as unknowns) from the same line.  The KKT
+matrix is factored densely (``lu_factor``) for each regularization tried: its size sets the
+cost (lemur4, 100 intervals: 2,806 unknowns, 2,006 constraints, about 5 s an iteration on
+the 2-core CPU).
 
 Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
 with IPOPT): with the Lagrangian ``J + mu^T c``, ``lam(t0) = d(J + mu^T c)/d x_0``,

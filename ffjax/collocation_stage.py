@@ -9,11 +9,12 @@ for every pair of a spatial system when ``SingleShooting.start`` is ``"auto"``:
    the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
    infeasible guess);
-   for a redundant arm (lemur4) also from the straight line plus self-motions of the arm
-   (``CollocationStage.self_motion``), keeping the cheapest collocation: on the lemur4
-   paper case Newton from the straight line converges (6 SQP iterations) to a local
-   optimum of cost 0.3164, while the optimum (0.1318) swings theta1 and theta3 in opposite
-   directions, a self-motion about the nearly aligned axes of joints 1 and 3 (spec §6);
+   on the lemur4 paper case Newton from the straight line converges (6 SQP iterations) to
+   a local optimum of cost 0.3164, not the optimum (0.1318, a large opposite theta1/theta3
+   swing, spec §6) that IPOPT reaches on CasADi's separated form; starts with a
+   self-motion of the redundant arm added to the straight line (+-0.5, +-1 rad over the
+   motion, +-1.2 rad from mid-motion) went back to 0.3164 or failed their line search, so
+   they are not kept;
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
@@ -38,7 +39,6 @@ import numpy as np
 from ffjax import collocation as co
 from ffjax import multiple_shooting as ms
 from ffjax import shooting
-from ffjax.generalized_jacobian import task_jacobian
 from ffjax.ik import inverse_kinematics
 from ffjax.reference import straight_line
 
@@ -56,11 +56,6 @@ class CollocationStage:
 
     collocation: co.Collocation = co.Collocation()
     segments: int = 40
-    # Redundant arms (more joints than task coordinates): further starts with a self-motion
-    # (the null space of the generalized Jacobian) added to the straight line, as
-    # (amplitude in rad reached at tf, onset as a fraction of tf); the collocation of lowest
-    # cost wins.
-    self_motion: tuple = ((-1.2, 0.5), (1.2, 0.5))
     multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
         initial_damping=1e-6, line_search=False, max_iterations=80)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
@@ -91,28 +86,6 @@ def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, dura
         usable = ~ref.singular & jnp.all(jnp.isfinite(w))
         best, kind = jnp.where(usable, w, best), jnp.where(usable, i, kind)
     return best, kind
-
-
-@functools.partial(jax.jit, static_argnames=("static",))
-def _self_motion_guess(x0: Array, start: Array, goal: Array, amplitude: Array, onset: Array, static, duration: Array):
-    """The straight line plus the self-motion ``amplitude * s(t) * n(q(t))``: ``n`` the unit
-    null vector of the task Jacobian ``J*`` along the line (sign kept continuous, first
-    joint's component positive at t0), ``s`` the quintic smooth step from 0 at
-    ``onset * tf`` to 1 at tf; the satellite and the torques of the line are kept (the SQP
-    repairs the defects)."""
-    p = static.problem(x0, goal, duration=duration)
-    n_int = static.config.collocation_stage.collocation.intervals
-    sys = p.system
-    nq, nb = sys.n_q, sys.n_base
-    ref = straight_line(sys, p.x0[:nq], start, goal, p.duration, steps=static.config.reference_steps)
-    null = jax.vmap(lambda q: jnp.linalg.svd(task_jacobian(sys, q))[2][-1])(ref.q)
-    null = null * (jnp.sign(null @ null[0]) * jnp.sign(null[0, 0]))[:, None]
-    tau = jnp.clip((ref.t / p.duration - onset) / (1.0 - onset), 0.0, 1.0)
-    smooth = tau**3 * (10 - 15 * tau + 6 * tau**2)
-    smooth_dot = 30 * tau**2 * (1 - tau) ** 2 / ((1.0 - onset) * p.duration)
-    q = ref.q.at[:, nb:].add(amplitude * smooth[:, None] * null)
-    qd = ref.qd.at[:, nb:].add(amplitude * smooth_dot[:, None] * null)
-    return co.guess_from_samples(p, n_int, ref.t, jnp.concatenate([q, qd], axis=1), ref.u)
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -147,24 +120,10 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     w0, kind = _guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), theta_goal, static, d)
     res, z0, fractions = _collocate(jnp.asarray(x0), jnp.asarray(goal), w0, static, d)
     iterations = int(res.iterations)
-    guess = GUESSES[int(kind)]
-    starts = []
-    system = static.system.value
-    if system.n_joints > system.n_task and int(kind) == 0:  # redundant arm, regular straight line
-        for a, onset in stage.self_motion:
-            w_a = _self_motion_guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), jnp.asarray(float(a)),
-                                     jnp.asarray(float(onset)), static, d)
-            r_a = _collocate(jnp.asarray(x0), jnp.asarray(goal), w_a, static, d)
-            iterations += int(r_a[0].iterations)
-            ok_a = int(r_a[0].result) == co.COLLOCATION_RESULTS.successful
-            starts.append(dict(self_motion=float(a), onset=float(onset), result=co.COLLOCATION_RESULTS.names[int(r_a[0].result)],
-                               cost=float(r_a[0].cost)))
-            if ok_a and (int(res.result) != co.COLLOCATION_RESULTS.successful or float(r_a[0].cost) < float(res.cost)):
-                (res, z0, fractions), guess = r_a, f"self_motion_{float(a):g}_from_{float(onset):g}"
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
-               guess=guess, self_motion_starts=starts)
-    log.info("collocation: %s from %s (cost %.6g); other starts %s", out["collocation_result"], guess, float(res.cost),
-             starts)
+               guess=GUESSES[int(kind)])
+    log.info("collocation: %s from %s, cost %.6g, %d SQP iterations", out["collocation_result"], out["guess"],
+             float(res.cost), iterations)
     root = None
     if int(res.result) == co.COLLOCATION_RESULTS.successful:
         root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, static, d, exact=False)
