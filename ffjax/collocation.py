@@ -244,11 +244,6 @@ def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -
     return jnp.sum(costs), jnp.concatenate([defects.ravel(), psi])
 
 
-def _armijo(phi, phi0, alpha, slope):
-    """Sufficient decrease of the l1 merit (a non-finite value is rejected)."""
-    return jnp.isfinite(phi) & (phi <= phi0 + 1e-4 * alpha * slope)
-
-
 def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Collocation()) -> CollocationResult:
     """SQP from the unknowns ``w0`` (:func:`pack`, :func:`guess_from_samples`).  Jittable and
     vmappable over pairs (every lane keeps its own result code and iteration count)."""

@@ -1,20 +1,17 @@
 """The last robust stage of ``ffjax.solve``: direct collocation, then graded multiple shooting.
 
 For the pairs that single shooting from the straight line and the continuation in the goal
-cannot do (lemur4: spec §6; planar2 pairs whose straight line is dynamically singular), and
-for every pair of a spatial system when ``SingleShooting.start`` is ``"auto"``:
+cannot do (with ``SingleShooting.collocation = "fallback"``: planar2 pairs whose straight
+line is dynamically singular), and for every pair of a spatial system (``"spatial"``, the
+default: the straight-line costate guess diverges on lemur4, spec §6):
 
 1. the Hermite-Simpson collocation (:mod:`ffjax.collocation`) from the straight line;
    for a singular straight line, from the straight line to the farthest regular point on
    the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
    infeasible guess);
-   on the lemur4 paper case Newton from the straight line converges (6 SQP iterations) to
-   a local optimum of cost 0.3164, not the optimum (0.1318, a large opposite theta1/theta3
-   swing, spec §6) that IPOPT reaches on CasADi's separated form; starts with a
-   self-motion of the redundant arm added to the straight line (+-0.5, +-1 rad over the
-   motion, +-1.2 rad from mid-motion) went back to 0.3164 or failed their line search, so
-   they are not kept;
+   on the lemur4 paper case this reaches a local optimum (cost 0.3164), not the 0.1318 one
+   with the large opposite theta1/theta3 swing (README, Known limits);
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
@@ -64,7 +61,7 @@ class CollocationStage:
 
 @functools.partial(jax.jit, static_argnames=("static",))
 def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, duration: Array):
-    """Collocation unknowns from the straight line, else from its first regular sub-line
+    """Collocation unknowns from the straight line, else from its farthest regular sub-line
     (``SUBGOALS``), else from the joint-space interpolation to ``theta_goal`` (the inverse
     kinematics of the goal; satellite held, zero torques).  Returns ``(w0, kind)`` with
     ``kind`` the index of the sub-line used, or ``len(SUBGOALS)`` for the interpolation."""
