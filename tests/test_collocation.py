@@ -33,8 +33,19 @@ SINGULAR = np.array([[0.7821770123928726, 0.3618720282583222, 0.4245841143617168
                      [0.4169918026872778, 0.27456996589973837, 0.8023746488161783, 0.5883137069445501]])
 
 
+@pytest.fixture(scope="module", autouse=True)
+def no_persistent_cache():
+    """A clean-clone CI run segfaulted inside jax's persistent-cache write
+    (``compilation_cache.put_executable_and_time``) of this file's stage executables
+    (jax 0.10.2, CPU); compile them in memory only."""
+    previous = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    yield
+    jax.config.update("jax_enable_compilation_cache", previous)
+
+
 @pytest.fixture(scope="module")
-def solved():
+def solved(no_persistent_cache):
     sol = fs.solve(SYSTEM, START, GOAL, 4.0, solver=CONFIG)
     assert bool(sol.converged) and fs.PATHS[int(sol.path)] == "single_shooting"
     x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]
