@@ -38,10 +38,10 @@ def no_persistent_cache():
     """A clean-clone CI run segfaulted inside jax's persistent-cache write
     (``compilation_cache.put_executable_and_time``) of this file's stage executables
     (jax 0.10.2, CPU); compile them in memory only."""
-    previous = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
+    previous = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)  # checked at every write
     yield
-    jax.config.update("jax_enable_compilation_cache", previous)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
 
 
 @pytest.fixture(scope="module")
