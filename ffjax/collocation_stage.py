@@ -75,13 +75,16 @@ def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, dura
     q = p.x0[None, :nq] + s[:, None] * dq[None]
     best = co.guess_from_samples(p, n_int, t, jnp.concatenate([q, sd[:, None] * dq[None]], axis=1),
                                  jnp.zeros((t.shape[0], p.system.n_joints), x0.dtype))
-    kind = jnp.asarray(len(SUBGOALS))
-    for i, frac in reversed(list(enumerate(SUBGOALS))):  # the longest regular sub-line wins
+    def sub_line(frac):  # one trace for every fraction (vmapped), not one per fraction
         ref = straight_line(p.system, p.x0[:nq], start, start + frac * (goal - start), p.duration,
                             steps=static.config.reference_steps)
         w = co.guess_from_samples(p, n_int, ref.t, jnp.concatenate([ref.q, ref.qd], axis=1), ref.u)
-        usable = ~ref.singular & jnp.all(jnp.isfinite(w))
-        best, kind = jnp.where(usable, w, best), jnp.where(usable, i, kind)
+        return w, ~ref.singular & jnp.all(jnp.isfinite(w))
+
+    ws, usable = jax.vmap(sub_line)(jnp.asarray(SUBGOALS, x0.dtype))
+    first = jnp.argmax(usable)  # the longest regular sub-line wins (SUBGOALS is decreasing)
+    kind = jnp.where(jnp.any(usable), first, len(SUBGOALS))
+    best = jnp.where(jnp.any(usable), ws[first], best)
     return best, kind
 
 
