@@ -4,6 +4,16 @@ import jax
 
 # Entry points enable float64; the library never does at import.
 jax.config.update("jax_enable_x64", True)
-# Compiled programs are cached between runs of the suite (first run compiles).
-jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+
+# Compiled programs are cached between runs of the suite (first run compiles), one cache
+# folder per pytest-xdist worker: jax's cache writes an entry in place (no lock unless a
+# size limit is set), so a second process reading that entry mid-write deserializes a
+# partial executable.  Subprocesses (the CLI and notebook tests) inherit the worker's
+# folder through the environment; the worker waits on them, so no two processes ever
+# share a folder at the same time.
+CACHE_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".jax_cache",
+                                         os.environ.get("PYTEST_XDIST_WORKER", "main")))
+os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
+jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

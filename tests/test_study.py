@@ -2,7 +2,7 @@
 files, a run sharded over two (forced) CPU devices equals the single-device run, and an
 unreachable pair is reported while the others are solved.  Three easy planar2 pairs,
 the fast path only (``--no-robust``), 100 RK4 steps: the subprocesses share the
-persistent compile cache, so only the first run of each device count compiles."""
+worker's persistent compile cache (conftest), so only the first run of each device count compiles."""
 
 import csv
 import os
@@ -22,8 +22,6 @@ PAIRS = [(0.5, 0.3, 0.8, 0.6), (3.0, 0.3, 0.8, 0.6), (0.9, 0.25, 0.75, 0.45), (0
 
 def _env(devices: int = 1) -> dict:
     env = dict(os.environ)
-    env["JAX_COMPILATION_CACHE_DIR"] = os.path.abspath(os.path.join(ROOT, ".jax_cache"))
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
     env["JAX_PLATFORMS"] = "cpu"
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
