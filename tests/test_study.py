@@ -20,8 +20,10 @@ ROOT = os.path.join(os.path.dirname(__file__), "..")
 PAIRS = [(0.5, 0.3, 0.8, 0.6), (3.0, 0.3, 0.8, 0.6), (0.9, 0.25, 0.75, 0.45), (0.45, 0.7, 0.6, 0.55)]
 
 
-def _env(devices: int = 1) -> dict:
+def _env(devices: int = 1, cache_writes: bool = True) -> dict:
     env = dict(os.environ)
+    if not cache_writes:  # a process killed mid-write would leave a partial cache entry
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1e9"
     env["JAX_PLATFORMS"] = "cpu"
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
@@ -65,7 +67,7 @@ def test_unreachable_pair_reported_and_the_rest_solved(uninterrupted):
 
 def test_killed_study_resumes_to_identical_files(pairs_file, uninterrupted, tmp_path):
     out = tmp_path / "study"
-    proc = subprocess.Popen(_cmd(pairs_file, out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(_cmd(pairs_file, out), env=_env(cache_writes=False), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     res = out / "results.csv"
     deadline = time.time() + 900
     while time.time() < deadline and proc.poll() is None:
