@@ -13,21 +13,25 @@ the midpoint state is ``xm_k = (x_k + x_{k+1}) / 2 + h/8 (f_k - f_{k+1})`` with
 with ``x_0 = x0`` fixed.  Unknowns are ordered node by node, ``[x_0, u_0, um_0, x_1, ...]``
 (``x_0`` dropped), so interval ``k`` touches one contiguous slice of ``2 n_x + 3 n_u``
 unknowns and the constraint Jacobian and the Lagrangian's Hessian are assembled from
-per-interval blocks computed for all intervals at once (``vmap`` of ``jacfwd`` and
-``hessian``: exact second derivatives, by autodiff, as IPOPT gets them from CasADi).
+per-interval blocks computed for all intervals at once (``vmap``: Jacobians by forward-mode
+autodiff, Hessians by central differences of the autodiff gradient, ``HESSIAN_STEP``).
 
-Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian;
-where the step's null-space part has too little curvature (``t^T W t < kappa |t|^2``, an
-inertia-free test) a multiple of the identity is added to ``W`` (zero is tried first at
-every iteration, as IPOPT does); steps are globalized by IPOPT's filter line
-search (equality constraints), with a second-order correction at the full step (against
-the Maratos effect).  On the lemur4 paper case both this search and an l1-merit
-backtracking search (tried first; 78 iterations) converge from the straight line to a
-local optimum of cost 0.3164 (this one in 6 iterations), not the 0.1318 that IPOPT reaches
-on CasADi's separated form (accelerations as unknowns) from the same line.  The KKT
-matrix is factored densely (``lu_factor``) for each regularization tried: its size sets the
-cost (lemur4, 100 intervals: 2,806 unknowns, 2,006 constraints, about 5 s an iteration on
-the 2-core CPU).
+Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian,
+with exact inertia control: the smallest eigenvalue of the reduced Hessian (on the null
+space of the constraint Jacobian, from a complete QR) decides the multiple of the identity
+added to ``W``, so every step's tangential part is a descent direction and the iteration
+is repelled from saddle points; steps are globalized by IPOPT's filter line search
+(equality constraints), with a second-order correction at the full step (against the
+Maratos effect) and a feasibility restoration (minimum-norm Gauss-Newton steps on the
+constraints) where the search fails.  The result carries the second-order conditions at
+its point (``CollocationResult.curvature``: positive at a strict local minimum).  History
+on the lemur4 paper case from the straight line: an inertia-free curvature test (on the
+step alone) converged in 6 iterations to a saddle of cost 0.3164 (three negative reduced
+eigenvalues, the lowest -0.40 relative); exact inertia control without restoration went to
+cost 0.1404 in 21 iterations, then its line search failed at a violation of 1.5.  The KKT
+matrix is factored densely (``lu_factor``) once an iteration: its size sets the cost
+(lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints, about 5 s an iteration on the
+2-core CPU with the inertia-free test; the QR and the reduced eigenproblem add about 3 s).
 
 Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
 with IPOPT): with the Lagrangian ``J + mu^T c``, ``lam(t0) = d(J + mu^T c)/d x_0``,
@@ -51,7 +55,7 @@ from ffjax.shooting import value_and_jacobian
 Array = jax.Array
 
 __all__ = ["Collocation", "COLLOCATION_RESULTS", "CollocationResult", "pack", "unpack", "guess_from_samples",
-           "constraints", "objective", "solve_collocation", "trajectory_samples"]
+           "constraints", "objective", "reduced_hessian", "solve_collocation", "trajectory_samples"]
 
 
 # Result codes of :func:`solve_collocation` (``int`` inside jit): the NLP codes of the
@@ -71,8 +75,7 @@ class Collocation:
     tol: float = 1e-10
     stationarity_tol: float = 1e-8
     max_backtracks: int = 40
-    curvature: float = 1e-8  # kappa of the inertia-free test
-    max_regularizations: int = 14
+    curvature: float = 1e-8  # kappa: the least curvature of the reduced Hessian, relative to max |diag W|
     filter_size: int = 64  # the last this many filter entries are kept
 
 
@@ -88,6 +91,13 @@ class CollocationResult:
     stationarity: Array  # relative, as ``Collocation.stationarity_tol``
     iterations: Array
     result: Array  # COLLOCATION_RESULTS
+    # Second-order conditions at ``w`` (:func:`reduced_hessian`): the smallest eigenvalue of
+    # the Lagrangian's Hessian on the null space of the constraint Jacobian, relative to the
+    # largest in magnitude (positive at a strict local minimum; negative at a saddle, a KKT
+    # point that is no minimum), and its unit eigenvector, a feasible direction (to first
+    # order) of negative curvature there.
+    curvature: Array
+    curvature_direction: Array
 
 
 def _sizes(problem: ocp.Problem, intervals: int) -> tuple[int, int, int, int]:
@@ -238,6 +248,24 @@ def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, in
     return hl.at[fin, fin].add(hpsi)
 
 
+def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int) -> tuple[Array, Array]:
+    """Second-order conditions: eigenvalues (ascending) and unit eigenvectors (columns, in
+    the space of the unknowns ``w``) of ``Z^T W Z``, the Hessian ``W`` of the Lagrangian
+    ``J + mu^T defects + nu^T psi`` on the null space ``Z`` of the constraint Jacobian
+    (orthonormal, from a complete QR of ``A^T``; ``A`` has full row rank at a regular point).
+    At a KKT point, all eigenvalues positive: a strict local minimum; a negative one: a
+    saddle, not a minimum, and its eigenvector is a direction along the constraints in
+    which the cost decreases.  A Newton-type SQP converges to saddles as readily as to
+    minima (the lemur4 paper case from the straight line: README, Known limits)."""
+    nx = problem.n_state
+    a = _first_derivatives(problem, w, intervals)[3][:, nx:]
+    hl = _lagrangian_hessian(problem, w, mu, nu, intervals)[nx:, nx:]
+    q, _ = jnp.linalg.qr(a.T, mode="complete")
+    z = q[:, a.shape[0]:]
+    eig, vec = jnp.linalg.eigh(z.T @ hl @ z)
+    return eig, z @ vec
+
+
 def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array]:
     defects, costs = _intervals(problem, w, intervals)
     psi = ocp.terminal_function(problem, _final_state(problem, w, intervals))
@@ -260,45 +288,35 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
     def split(lmb):
         return lmb[:n_def].reshape(n_int, nx), lmb[n_def:]
 
-    def kkt_step(g, c, a, hl, delta_prev):
-        """Newton step ``d`` and new multipliers, with ``W = hl + delta I``: ``delta = 0``
-        first, as IPOPT; when the step's tangential part ``t`` (its projection on the null
-        space of ``A``) has too little curvature, ``t^T W t < kappa |t|^2``, ``delta`` grows
-        from ``delta_prev / 3`` by 8x (the inertia-free test: the null-space curvature is
-        what must be positive; the normal part restores feasibility and may have any).
-        Also returns the LU factors for the second-order correction."""
+    def kkt_step(g, c, a, hl):
+        """Newton step ``d`` and new multipliers, with ``W = hl + delta I`` and ``delta`` the
+        inertia correction computed exactly: with ``Z`` an orthonormal basis of the null
+        space of ``A`` (complete QR of ``A^T``), ``Z^T W Z = Z^T hl Z + delta I``, so
+        ``delta = 0`` when the smallest eigenvalue ``e`` of ``Z^T hl Z`` is at least
+        ``kappa * scale``, else ``2 (kappa * scale - e)`` (the reduced Hessian then has its
+        negative curvature reflected, as IPOPT's growing ``delta`` overshoots the needed one
+        by up to 8x).  The KKT matrix then has the inertia of a minimum, ``(n, m, 0)``, and
+        the step's tangential part is a descent direction: the iteration is repelled from
+        saddle points.  (A test on the step alone, inertia-free, let the SQP converge to a
+        saddle on the lemur4 paper case, cost 0.3164.)  Also returns the LU factors for
+        the second-order correction."""
         n_c = c.shape[0]
-        eye = jnp.eye(n_w, dtype=g.dtype)
         scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-        normal = cho_factor(a @ a.T)
-
-        def attempt(delta):
-            kkt = jnp.block([[hl + delta * eye, a.T], [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
-            lu = lu_factor(kkt)
-            sol = lu_solve(lu, -jnp.concatenate([g, c]))
-            d = sol[:n_w]
-            t = d - a.T @ cho_solve(normal, a @ d)
-            curv = t @ (hl @ t) + delta * (t @ t)
-            ok = jnp.all(jnp.isfinite(sol)) & (curv >= options.curvature * scale * (t @ t))
-            return lu, sol, ok
-
-        def cond(s):
-            return (~s[3]) & (s[4] < options.max_regularizations)
-
-        def body(s):
-            delta = jnp.where(s[0] == 0.0, jnp.maximum(delta_prev / 3.0, 1e-8 * scale), 8.0 * s[0])
-            lu, sol, ok = attempt(delta)
-            return delta, lu, sol, ok, s[4] + 1
-
-        zero = jnp.zeros((), g.dtype)
-        lu, sol, ok = attempt(zero)
-        delta, lu, sol, ok, _ = jax.lax.while_loop(cond, body, (zero, lu, sol, ok, 0))
+        q, _ = jnp.linalg.qr(a.T, mode="complete")
+        z = q[:, n_c:]
+        smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
+        floor = options.curvature * scale
+        delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
+        kkt = jnp.block([[hl + delta * jnp.eye(n_w, dtype=g.dtype), a.T],
+                         [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
+        lu = lu_factor(kkt)
+        sol = lu_solve(lu, -jnp.concatenate([g, c]))
         return sol[:n_w], sol[n_w:], lu, delta
 
     def in_filter(filt, theta, phi):
         return jnp.any((theta >= filt[0]) & (phi >= filt[1]))
 
-    def move(w, lmb, delta_prev, filt, n_filt, bounds, m):
+    def move(w, lmb, filt, n_filt, bounds, m):
         """One SQP step with the filter line search of Waechter and Biegler (IPOPT, equality
         constraints only): a trial point is acceptable when it is not dominated by the
         filter and makes enough progress in either the infeasibility ``theta = |c|_1`` or
@@ -308,7 +326,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         cost, g, c, a = m
         theta_max, theta_min = bounds
         hl = _lagrangian_hessian(problem, w, *split(lmb), n_int)[nx:, nx:]
-        d, lmb_new, lu, delta = kkt_step(g, c, a, hl, delta_prev)
+        d, lmb_new, lu, delta = kkt_step(g, c, a, hl)
         theta = jnp.sum(jnp.abs(c))
         slope = g @ d
         w_full = w + d
@@ -343,10 +361,33 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             ok_full, lambda: (1, True, aug_full),
             lambda: jax.lax.while_loop(search_cond, search_body, (jnp.where(use_soc, 0, 1), False, False)))
         point, alpha = trial_point(n_trials - 1)
-        accepted = ok_full | ok_search
-        w_next = jnp.where(ok_full, w_full, jnp.where(ok_search, point, w))  # a failed search keeps w
+        searched = ok_full | ok_search
+
+        def restore():
+            """Feasibility restoration (IPOPT's phase, simplified) where the search finds no
+            acceptable point: the minimum-norm Gauss-Newton step on ``c``,
+            ``-A^T (A A^T)^-1 c``, halved until ``theta`` passes Armijo's rule (its slope
+            along the step is ``-theta``); the current point enters the filter, so the
+            search cannot return to it.  The multipliers are kept."""
+            d_r = -a.T @ cho_solve(cho_factor(a @ a.T), c)
+
+            def r_cond(s):
+                return ~s[1] & (s[0] <= options.max_backtracks)
+
+            def r_body(s):
+                step = 0.5 ** s[0]
+                th = jnp.sum(jnp.abs(_objective_and_constraints(problem, w + step * d_r, n_int)[1]))
+                return s[0] + 1, jnp.isfinite(th) & (th <= (1 - 1e-4 * step) * theta)
+
+            n_r, ok_r = jax.lax.while_loop(r_cond, r_body, (0, False))
+            return w + 0.5 ** (n_r - 1) * d_r, ok_r
+
+        w_rest, restored = jax.lax.cond(searched, lambda: (w, False), restore)
+        accepted = searched | restored
+        # A failed search and restoration keep w (line_search_failed).
+        w_next = jnp.where(ok_full, w_full, jnp.where(ok_search, point, jnp.where(restored, w_rest, w)))
         alpha = jnp.where(ok_full, 1.0, jnp.where(ok_search, alpha, 0.0))
-        augment = jnp.where(ok_full, aug_full, aug_search) & accepted
+        augment = (jnp.where(ok_full, aug_full, aug_search) & searched) | restored
         slot = n_filt % filt.shape[1]
         entry = jnp.stack([(1 - 1e-5) * theta, cost - 1e-5 * theta])
         filt = jnp.where(augment, filt.at[:, slot].set(entry), filt)
@@ -355,7 +396,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
     def body(state):
         """Measure the iterate; stop (converged, out of iterations, non-finite) or move.
         The first multipliers are the least-squares ones, ``argmin |grad J + A^T lmb|``."""
-        w, lmb, delta, filt, n_filt, bounds, it, _, _ = state
+        w, lmb, delta, filt, n_filt, bounds, it, _, _ = state  # delta: the last inertia correction
         cost, g, c, a = _first_derivatives(problem, w, n_int)
         g, a = g[nx:], a[:, nx:]
         theta = jnp.sum(jnp.abs(c))
@@ -370,7 +411,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         stop = converged | ~finite | (it >= options.max_iterations)
         w, lmb, delta, filt, n_filt, accepted = jax.lax.cond(
             stop, lambda: (w, lmb, delta, filt, n_filt, True),
-            lambda: move(w, lmb, delta, filt, n_filt, bounds, (cost, g, c, a)))
+            lambda: move(w, lmb, filt, n_filt, bounds, (cost, g, c, a)))
         result = jnp.where(converged, COLLOCATION_RESULTS.successful,
                            jnp.where(~finite, COLLOCATION_RESULTS.nonfinite,
                                      jnp.where(it >= options.max_iterations, COLLOCATION_RESULTS.max_steps_reached,
@@ -385,8 +426,10 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
     w, lmb, *_, it, result, (cost, viol, stat) = jax.lax.while_loop(lambda s: s[7] < 0, body, state)
     mu, nu = split(lmb)
     lam0 = jax.grad(lambda x0: _lagrangian_head(problem, x0, w, mu[0], n_int))(problem.x0.astype(w.dtype))
+    eig, vec = reduced_hessian(problem, w, mu, nu, n_int)
     return CollocationResult(w=w, mu=mu, nu=nu, lam0=lam0, cost=cost, max_violation=viol, stationarity=stat,
-                             iterations=it, result=result)
+                             iterations=it, result=result, curvature=eig[0] / jnp.maximum(jnp.max(jnp.abs(eig)), 1e-300),
+                             curvature_direction=vec[:, 0])
 
 
 def _lagrangian_head(problem: ocp.Problem, x0: Array, w: Array, mu0: Array, intervals: int) -> Array:

@@ -10,8 +10,9 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
    infeasible guess);
-   on the lemur4 paper case this reaches a local optimum (cost 0.3164), not the 0.1318 one
-   with the large opposite theta1/theta3 swing (README, Known limits);
+   where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
+   eigenvalue, ``CollocationResult.curvature``: Newton-type SQP converges to those too),
+   it restarts from the saddle moved along the negative-curvature direction (``escapes``);
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
@@ -57,6 +58,12 @@ class CollocationStage:
         initial_damping=1e-6, line_search=False, max_iterations=80)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
         initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False)
+    # Restarts of the SQP from a saddle, ``w + s d`` with ``d`` its unit negative-curvature
+    # direction: ``s = escape_step`` then ``-escape_step``, then doubled, until a restart
+    # ends at a lower cost; a relative curvature below ``-saddle_tol`` is a saddle.
+    escapes: int = 4
+    escape_step: float = 1.0
+    saddle_tol: float = 1e-6
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -109,21 +116,48 @@ def _multiple_shooting(x0: Array, goal: Array, z0: Array, fractions: Array, stat
     return ms.solve_multiple_shooting(p, z0, stage.segments, static.config.steps, root, fractions)
 
 
+def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
+    """Restart the SQP from a saddle along its negative-curvature direction (``escapes``,
+    ``escape_step``); a restart is kept when it converges at a lower cost.  Returns the
+    kept ``_collocate`` output, the restarts made and their SQP iterations."""
+    stage = static.config.collocation_stage
+    successful = co.COLLOCATION_RESULTS.successful
+    iterations = 0
+    for k in range(stage.escapes):
+        res = collocated[0]
+        if int(res.result) != successful or float(res.curvature) >= -stage.saddle_tol:
+            return collocated, k, iterations
+        step = (1.0 if k % 2 == 0 else -1.0) * stage.escape_step * 2.0 ** (k // 2)
+        trial = _collocate(jnp.asarray(x0), jnp.asarray(goal), res.w + step * res.curvature_direction, static, d)
+        iterations += int(trial[0].iterations)
+        log.info("collocation: restart %d from the saddle (step %g): %s, cost %.6g, curvature %.3g", k + 1, step,
+                 co.COLLOCATION_RESULTS.names[int(trial[0].result)], float(trial[0].cost), float(trial[0].curvature))
+        if int(trial[0].result) == successful and float(trial[0].cost) < float(res.cost) * (1.0 - 1e-9):
+            collocated = trial
+    return collocated, stage.escapes, iterations
+
+
 def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.ndarray, duration: float) -> dict:
     """One pair through the stage: ``z`` (single-shooting unknowns ``[lam(t0), nu]``),
     ``y_nodes`` (K, 2 n_x) and ``t_nodes`` (K + 1,) for the record, ``residual``,
     ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus Levenberg-Marquardt) and
-    the collocation's own result and cost."""
+    the collocation's own result, cost, relative curvature and saddle restarts."""
     stage = static.config.collocation_stage
     d = jnp.asarray(duration, jnp.float64)
     theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
     w0, kind = _guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), theta_goal, static, d)
     res, z0, fractions = _collocate(jnp.asarray(x0), jnp.asarray(goal), w0, static, d)
     iterations = int(res.iterations)
+    log.info("collocation: %s from %s, cost %.6g, curvature %.3g, %d SQP iterations",
+             co.COLLOCATION_RESULTS.names[int(res.result)], GUESSES[int(kind)], float(res.cost), float(res.curvature),
+             iterations)
+    (res, z0, fractions), escapes, more = _escape_saddles(static, x0, goal, (res, z0, fractions), d)
+    iterations += more
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
-               guess=GUESSES[int(kind)])
-    log.info("collocation: %s from %s, cost %.6g, %d SQP iterations", out["collocation_result"], out["guess"],
-             float(res.cost), iterations)
+               collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)])
+    if int(res.result) == co.COLLOCATION_RESULTS.successful and float(res.curvature) < -stage.saddle_tol:
+        log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
+                    "no local minimum", float(res.curvature), escapes)
     root = None
     if int(res.result) == co.COLLOCATION_RESULTS.successful:
         root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, static, d, exact=False)

@@ -57,17 +57,41 @@ def solved(no_persistent_cache):
     return p, sol, res, (z_graded, fractions)
 
 
-def test_sqp_converges_to_a_kkt_point(solved):
+@pytest.fixture(scope="module")
+def lagrangian_gradient(solved):
+    """``grad_w (J + lmb^T c)(w, lmb)`` by reverse mode through the plain functions,
+    independent of the dense per-interval assembly the solver uses."""
+    p = solved[0]
+    return jax.jit(jax.grad(lambda w, lmb: co.objective(p, w, INTERVALS) + lmb @ co.constraints(p, w, INTERVALS)))
+
+
+def test_sqp_converges_to_a_kkt_point(solved, lagrangian_gradient):
     p, _, res, _ = solved
     assert int(res.result) == co.COLLOCATION_RESULTS.successful
     c = co.constraints(p, res.w, INTERVALS)
     assert float(jnp.max(jnp.abs(c))) <= 1e-10
-    # Stationarity of J + lmb^T c by reverse mode through the plain functions, independent
-    # of the dense per-interval assembly the solver uses.
     lmb = jnp.concatenate([res.mu.ravel(), res.nu])
-    grad_j = jax.grad(lambda w: co.objective(p, w, INTERVALS))(res.w)
-    grad_l = jax.grad(lambda w: co.objective(p, w, INTERVALS) + lmb @ co.constraints(p, w, INTERVALS))(res.w)
-    assert float(jnp.max(jnp.abs(grad_l))) <= 1e-7 * float(jnp.max(jnp.abs(grad_j)))
+    grad_j = lagrangian_gradient(res.w, jnp.zeros_like(lmb))
+    assert float(jnp.max(jnp.abs(lagrangian_gradient(res.w, lmb)))) <= 1e-7 * float(jnp.max(jnp.abs(grad_j)))
+
+
+def test_second_order_conditions_at_the_optimum(solved, lagrangian_gradient):
+    """A strict local minimum: the Lagrangian's Hessian is positive definite on the null
+    space of the constraint Jacobian.  The solver's curvature (per-interval blocks, QR
+    null space) against an independent one: central differences of the whole Lagrangian's
+    reverse-mode gradient, ``jacfwd`` of the plain constraints, numpy's SVD null space."""
+    p, _, res, _ = solved
+    w, lmb = np.asarray(res.w), jnp.concatenate([res.mu.ravel(), res.nu])
+    eps = 1e-5 * np.maximum(1.0, np.abs(w))
+    rows = [np.asarray(lagrangian_gradient(jnp.asarray(w + e), lmb) - lagrangian_gradient(jnp.asarray(w - e), lmb))
+            for e in np.diag(eps)]
+    hess = np.asarray(rows) / (2.0 * eps[:, None])
+    a = np.asarray(jax.jacfwd(lambda v: co.constraints(p, v, INTERVALS))(res.w))
+    z = np.linalg.svd(a)[2][a.shape[0]:].T
+    eig = np.linalg.eigvalsh(z.T @ (0.5 * (hess + hess.T)) @ z)
+    relative = eig[0] / np.max(np.abs(eig))
+    assert relative > 0.0 and float(res.curvature) > 0.0
+    assert abs(float(res.curvature) - relative) <= 1e-4 * relative
 
 
 def test_cost_matches_the_extremal(solved):
