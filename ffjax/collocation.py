@@ -29,9 +29,10 @@ on the lemur4 paper case from the straight line: an inertia-free curvature test 
 step alone) converged in 6 iterations to a saddle of cost 0.3164 (three negative reduced
 eigenvalues, the lowest -0.40 relative); exact inertia control without restoration went to
 cost 0.1404 in 21 iterations, then its line search failed at a violation of 1.5.  The KKT
-matrix is factored densely (``lu_factor``) once an iteration: its size sets the cost
-(lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints, about 5 s an iteration on the
-2-core CPU with the inertia-free test; the QR and the reduced eigenproblem add about 3 s).
+matrix is factored densely (``lu_factor``) once an iteration: with the QR its size sets
+the cost (lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line
+104 iterations in 529 s on the 2-core CPU beside another job, after about 8 min of
+compilation; the paper-like minimum, cost 0.131795, the same point as CasADi + IPOPT's).
 
 Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
 with IPOPT): with the Lagrangian ``J + mu^T c``, ``lam(t0) = d(J + mu^T c)/d x_0``,
