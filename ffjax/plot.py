@@ -22,49 +22,61 @@ def _save(fig, out: str, name: str) -> list[str]:
 
 
 def study_figures(rows: list[dict], system_name: str, out: str) -> list[str]:
-    """Histogram of reductions (paper mean marked), cost scatter, start/goal map."""
-    use = [r for r in rows if r["converged"] == "true" and r["reduction"] != ""]
-    red = np.array([float(r["reduction"]) for r in use])
-    cs = np.array([float(r["cost_straight"]) for r in use])
-    co = np.array([float(r["cost_optimal"]) for r in use])
+    """Histogram of reductions (paper mean marked), cost scatter, start/goal map.
+
+    Vectorized (boolean masks, one LineCollection; above 2,000 pairs rasterized markers and
+    a hexagonal-bin map): a 100,000-pair study renders in seconds (the per-pair plotting
+    before took 7 min on the 2-core CPU)."""
+    from matplotlib.collections import LineCollection
+
+    use = np.array([r["converged"] == "true" and r["reduction"] != "" for r in rows], dtype=bool)
+    num = lambda key, mask: np.array([float(r[key]) for r, m in zip(rows, mask) if m])  # noqa: E731
+    red, cs, co = num("reduction", use), num("cost_straight", use), num("cost_optimal", use)
+    ends = np.array([[float(r[k]) for k in ("start_x", "start_y", "goal_x", "goal_y")] for r in rows]).reshape(-1, 4)
+    many = len(rows) > 2000
     files = []
     fig, ax = plt.subplots(figsize=(6, 4))
     if red.size:
-        ax.hist(100 * red, bins=max(5, min(30, red.size // 2)), color="tab:blue", alpha=0.8)
+        ax.hist(100 * red, bins=max(5, min(60 if many else 30, red.size // 2)), color="tab:blue", alpha=0.8)
         ax.axvline(100 * red.mean(), color="tab:blue", ls="--", label=f"ffjax mean {100 * red.mean():.1f} %")
     if system_name == "planar2":
         ax.axvline(49.4, color="tab:red", ls=":", label="paper mean 49.4 %")
     ax.set_xlabel("cost reduction (%)")
     ax.set_ylabel("pairs")
     ax.set_title(f"{system_name}: {red.size} converged pairs with a straight-line reference")
-    ax.legend()
+    ax.legend(loc="upper right")
     files += _save(fig, out, "reduction_histogram")
 
     fig, ax = plt.subplots(figsize=(5, 5))
     if cs.size:
-        ax.loglog(cs, co, "o", ms=4)
+        ax.loglog(cs, co, "o", ms=1.5 if many else 4, alpha=0.3 if many else 1.0, rasterized=many)
         lim = [min(cs.min(), co.min()) * 0.8, max(cs.max(), co.max()) * 1.2]
         ax.plot(lim, lim, "k-", lw=0.8, label="equal cost")
-        ax.legend()
+        ax.legend(loc="upper left")
     ax.set_xlabel(r"cost_straight (N$^2$ m$^2$ s)")
     ax.set_ylabel(r"cost_optimal (N$^2$ m$^2$ s)")
     files += _save(fig, out, "cost_scatter")
 
     fig, ax = plt.subplots(figsize=(6, 5))
-    for r in rows:
-        sx, sy, gx, gy = (float(r[k]) for k in ("start_x", "start_y", "goal_x", "goal_y"))
-        ax.plot([sx, gx], [sy, gy], color="0.8", lw=0.6, zorder=0)
-    if use:
-        sc = ax.scatter([float(r["goal_x"]) for r in use], [float(r["goal_y"]) for r in use], c=100 * red, cmap="viridis", s=25, label="goal")
-        ax.scatter([float(r["start_x"]) for r in use], [float(r["start_y"]) for r in use], c=100 * red, cmap="viridis", s=25, marker="s", label="start")
-        fig.colorbar(sc, ax=ax, label="reduction (%)")
-    bad = [r for r in rows if r not in use]
-    if bad:
-        ax.scatter([float(r["goal_x"]) for r in bad], [float(r["goal_y"]) for r in bad], c="red", marker="x", s=30, label="singular / unconverged (goal)")
+    if many:  # too many markers to see: mean reduction per goal cell, converged pairs only
+        if use.any():
+            hb = ax.hexbin(ends[use, 2], ends[use, 3], C=100 * red, reduce_C_function=np.mean, gridsize=30,
+                           cmap="viridis", vmin=0, vmax=100)
+            fig.colorbar(hb, ax=ax, label="mean reduction (%) of the pairs ending in a cell")
+        ax.set_title(f"{use.sum()} of {len(rows)} pairs converged with a regular straight line", fontsize=9)
+    else:
+        ax.add_collection(LineCollection(ends.reshape(-1, 2, 2), colors="0.8", linewidths=0.6, zorder=0))
+        if (~use).any():
+            ax.scatter(ends[~use, 2], ends[~use, 3], c="red", marker="x", s=30, label="singular / unconverged (goal)")
+        if use.any():
+            sc = ax.scatter(ends[use, 2], ends[use, 3], c=100 * red, cmap="viridis", s=25, label="goal")
+            ax.scatter(ends[use, 0], ends[use, 1], c=100 * red, cmap="viridis", s=25, marker="s", label="start")
+            fig.colorbar(sc, ax=ax, label="reduction (%)")
+        ax.autoscale_view()
+        ax.legend(fontsize=7, loc="upper right")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_aspect("equal")
-    ax.legend(fontsize=7)
     files += _save(fig, out, "pairs_map")
     return files
 

@@ -121,7 +121,10 @@ def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.S
     return recs
 
 
-def summarize(rows: list[dict], system_name: str, wall_s: float, compile_s: float | None) -> dict:
+def summarize(rows: list[dict], system_name: str, wall_s: float, first_chunk_s: float | None, n_solved: int) -> dict:
+    """Statistics over every row; the timings cover this run only: ``n_solved`` pairs in
+    ``wall_s`` (a resumed study's earlier pairs are in the rows, not in the rate), the first
+    chunk's time ``first_chunk_s`` including its compilation."""
     conv = [r for r in rows if r["converged"] == "true"]
     sing = [r for r in rows if r["reference"] == "singular"]
     red = np.array([float(r["reduction"]) for r in conv if r["reduction"] != ""])
@@ -137,7 +140,8 @@ def summarize(rows: list[dict], system_name: str, wall_s: float, compile_s: floa
         # (kept in the statistics; a multi-start would look for a better one).
         n_worse_than_straight=int(np.sum(red < 0)),
         n_robust_path=sum(r["path"] == "continuation" for r in rows),
-        wall_s=wall_s, pairs_per_s=len(rows) / wall_s if wall_s > 0 else None, compile_s=compile_s,
+        n_solved_this_run=n_solved, wall_s=wall_s,
+        pairs_per_s=n_solved / wall_s if wall_s > 0 and n_solved else None, first_chunk_s=first_chunk_s,
         devices=[str(d) for d in jax.local_devices()],
     )
     if system_name in PAPER:
@@ -182,14 +186,15 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
 
     bar = _progress(len(pairs), len(done_rows), quiet)
     t0 = time.perf_counter()
-    compile_s = None
+    first_chunk_s = None
     k = system.n_task
-    for lo in range(len(done_rows), len(pairs), chunk):
+    n_before = len(done_rows)
+    for lo in range(n_before, len(pairs), chunk):
         hi = min(lo + chunk, len(pairs))
         tc = time.perf_counter()
         recs = solve_chunk(system, pairs[lo:hi], duration, config, chunk)
-        if compile_s is None:
-            compile_s = time.perf_counter() - tc  # first chunk: compile + solve
+        if first_chunk_s is None:
+            first_chunk_s = time.perf_counter() - tc  # compile + solve
         rows = []
         for i, (p, r) in enumerate(zip(pairs[lo:hi], recs)):
             vals = [lo + i] + list(p[:k]) + list(p[k:]) + [r["reference"], r["converged"], r["cost_straight"],
@@ -204,7 +209,7 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
         bar(hi, sum(r["converged"] == "true" for r in done_rows))
     wall = time.perf_counter() - t0
     all_rows = _read_results(res_path, cols)
-    summary = summarize(all_rows, system_name, wall, compile_s)
+    summary = summarize(all_rows, system_name, wall, first_chunk_s, len(pairs) - n_before)
     with open(os.path.join(out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
     try:
