@@ -261,10 +261,16 @@ def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, interv
     nx = problem.n_state
     a = _first_derivatives(problem, w, intervals)[3][:, nx:]
     hl = _lagrangian_hessian(problem, w, mu, nu, intervals)[nx:, nx:]
-    q, _ = jnp.linalg.qr(a.T, mode="complete")
-    z = q[:, a.shape[0]:]
+    z = _null_space(a)
     eig, vec = jnp.linalg.eigh(z.T @ hl @ z)
     return eig, z @ vec
+
+
+def _null_space(a: Array) -> Array:
+    """Orthonormal basis (columns) of the null space of ``a`` (m, n), m < n, full row rank:
+    the last ``n - m`` columns of the complete QR factor of ``a^T``."""
+    q, _ = jnp.linalg.qr(a.T, mode="complete")
+    return q[:, a.shape[0]:]
 
 
 def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array]:
@@ -303,8 +309,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         the second-order correction."""
         n_c = c.shape[0]
         scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-        q, _ = jnp.linalg.qr(a.T, mode="complete")
-        z = q[:, n_c:]
+        z = _null_space(a)
         smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
         floor = options.curvature * scale
         delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))

@@ -16,9 +16,15 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
-3. multiple shooting with forward-difference Jacobians (``multiple_root``), then, where
-   it has not converged, with the exact forward-mode Jacobian (``exact_root``) from its
-   last iterate: on lemur4 the differences stall at about 2e-8 (README).
+3. multiple shooting with forward-difference Jacobians and near-Newton steps
+   (``multiple_root``: damping 1e-10 relative to diag(J^T J), backtracking), then, where
+   it has not converged, with the exact forward-mode Jacobian and Nielsen's damping
+   (``exact_root``) from its last iterate.  The collocation's point is close to the
+   extremal, so Newton converges fast; Nielsen's damping from 1e-6 swamps the weak
+   directions of the ill-conditioned multiple-shooting Jacobian: on the lemur4 paper
+   case (0.131795 point, 40 graded segments, 400 steps) near-Newton converged in 8
+   iterations (residual 1.5e-10), Nielsen's damping had not in 80 forward-difference
+   and 60 exact iterations.
 
 Pairs run one after another (each is a dense KKT system of a few thousand unknowns and a
 multiple-shooting system of about 1,600), every stage compiled once per system and options.
@@ -55,7 +61,7 @@ class CollocationStage:
     collocation: co.Collocation = co.Collocation()
     segments: int = 40
     multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
-        initial_damping=1e-6, line_search=False, max_iterations=80)
+        initial_damping=1e-10, line_search=True, max_iterations=40)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
         initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False)
     # Restarts of the SQP from a saddle, ``w + s d`` with ``d`` its unit negative-curvature

@@ -5,6 +5,7 @@ the fast path only (``--no-robust``), 100 RK4 steps: the subprocesses share the
 worker's persistent compile cache (conftest), so only the first run of each device count compiles."""
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -83,14 +84,14 @@ def test_killed_study_resumes_to_identical_files(pairs_file, uninterrupted, tmp_
     resumed = subprocess.run(_cmd(pairs_file, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stderr
     assert res.read_text() == (uninterrupted / "results.csv").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n"] == len(PAIRS) and summary["n_solved_this_run"] == len(PAIRS) - n_before  # the rate's pairs
 
 
 def test_two_cpu_devices_give_the_single_device_results(pairs_file, uninterrupted, tmp_path):
     out = tmp_path / "study"
     run = subprocess.run(_cmd(pairs_file, out), env=_env(devices=2), capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr
-    import json
-
     assert len(json.loads((out / "summary.json").read_text())["devices"]) == 2
     a, b = _rows(out), _rows(uninterrupted)
     for ra, rb in zip(a, b):
