@@ -23,8 +23,8 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    extremal, so Newton converges fast; Nielsen's damping from 1e-6 swamps the weak
    directions of the ill-conditioned multiple-shooting Jacobian: on the lemur4 paper
    case (0.131795 point, 40 graded segments, 400 steps) near-Newton converged in 8
-   iterations (residual 1.5e-10), Nielsen's damping had not in 80 forward-difference
-   and 60 exact iterations.
+   iterations (residual 1.5e-10); with Nielsen's damping the same stage had not finished
+   after 35 min, and from CasADi's point it had taken 381 iterations.
 
 Pairs run one after another (each is a dense KKT system of a few thousand unknowns and a
 multiple-shooting system of about 1,600), every stage compiled once per system and options.
