@@ -8,6 +8,37 @@ import sys
 import time
 
 
+# XLA's compile threads recurse deeper than glibc's default thread stack on the lemur4
+# collocation stage: `ffjax study --system lemur4` segfaulted compiling it under the default
+# 8 MiB (`ulimit -s`; the same `solve` ran through), and `ffjax solve` under `ulimit -s
+# unlimited` (2 MiB thread stacks).  Stack pages are only reserved, not touched, so a large
+# default costs address space only.
+THREAD_STACK_BYTES = 64 << 20
+
+
+def large_thread_stacks(size: int = THREAD_STACK_BYTES) -> bool:
+    """Make ``size`` bytes the stack of every thread created from now on (glibc's
+    ``pthread_setattr_default_np``; XLA starts its threads after this, at the first
+    computation), and let the main thread's stack grow as far (``RLIMIT_STACK``, within
+    the hard limit).  Returns False where the C library has no such call (not glibc)."""
+    import ctypes
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_STACK)
+    if soft != resource.RLIM_INFINITY and soft < size:
+        resource.setrlimit(resource.RLIMIT_STACK, (size if hard == resource.RLIM_INFINITY else min(size, hard), hard))
+    try:
+        libc = ctypes.CDLL(None)
+        attr = ctypes.create_string_buffer(256)  # >= sizeof(pthread_attr_t) (56 on x86-64)
+        if libc.pthread_attr_init(attr) != 0:
+            return False
+        ok = libc.pthread_attr_setstacksize(attr, ctypes.c_size_t(size)) == 0 and libc.pthread_setattr_default_np(attr) == 0
+        libc.pthread_attr_destroy(attr)
+        return ok
+    except (OSError, AttributeError):
+        return False
+
+
 def _enable_x64():
     import jax
 
@@ -130,6 +161,7 @@ def _human(d: dict) -> str:
 
 
 def main(argv=None) -> int:
+    large_thread_stacks()
     from ffjax.costs import BUILTIN
 
     parser = argparse.ArgumentParser(prog="ffjax", description="Optimal trajectories of free-floating space manipulators")

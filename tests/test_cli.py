@@ -59,3 +59,32 @@ def test_pairs_file_errors(tmp_path):
     good = tmp_path / "good.csv"
     good.write_text("start_x,start_y,goal_x,goal_y\n0.5,0.3,0.8,0.6\n3.0,0.3,0.8,0.6\n")
     np.testing.assert_array_equal(read_pairs(str(good), planar2()), [[0.5, 0.3, 0.8, 0.6], [3.0, 0.3, 0.8, 0.6]])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's pthread_setattr_default_np")
+def test_entry_point_gives_new_threads_large_stacks():
+    """The CLI enlarges the default thread stack before XLA starts its compile threads (an
+    8 MiB stack overflowed compiling the lemur4 collocation stage): a thread started after
+    it reports the new size through ``pthread_getattr_np``."""
+    import ctypes
+    import threading
+
+    from ffjax.cli import THREAD_STACK_BYTES, large_thread_stacks
+
+    libc = ctypes.CDLL(None)
+    libc.pthread_self.restype = ctypes.c_ulong
+    libc.pthread_getattr_np.argtypes = [ctypes.c_ulong, ctypes.c_void_p]
+    sizes = []
+
+    def own_stack():
+        attr, size = ctypes.create_string_buffer(256), ctypes.c_size_t()
+        assert libc.pthread_getattr_np(libc.pthread_self(), attr) == 0
+        libc.pthread_attr_getstacksize(attr, ctypes.byref(size))
+        libc.pthread_attr_destroy(attr)
+        sizes.append(size.value)
+
+    assert large_thread_stacks()
+    t = threading.Thread(target=own_stack)
+    t.start()
+    t.join()
+    assert sizes and sizes[0] >= THREAD_STACK_BYTES
