@@ -14,7 +14,7 @@
 # 2. The Monte Carlo study of Section 4 (30 random pairs; paper: mean reduction 49.4 %,
 #    lowest 19.67 %).
 # 3. The spatial 4-DOF LEMUR case (paper: 11.4 -> 3.56, 68 %) with the preset's assumed
-#    link data (spec §4): the straight line and, where it converges, the optimum.
+#    link data (spec §4): the straight line and the optimum (about 23 min on a 2-core CPU).
 #
 # `FFJAX_NOTEBOOK_QUICK=1` (the test suite) runs 4 pairs instead of 30 and skips the
 # lemur4 optimum.
@@ -24,6 +24,9 @@ import os
 
 import jax
 
+from ffjax.cli import large_thread_stacks
+
+large_thread_stacks()  # before the first computation: XLA's compile threads need them for lemur4 (README)
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
