@@ -39,6 +39,43 @@ def large_thread_stacks(size: int = THREAD_STACK_BYTES) -> bool:
         return False
 
 
+# jaxlib's CPU decompositions (QR, eigh, LU, Cholesky: the collocation SQP's linear algebra)
+# call the OpenBLAS bundled with scipy, which jax loads at its first such call.  OpenBLAS's
+# threads busy-wait for work: with both cores of the 2-core machine already busy (XLA's
+# threads, a second pytest worker, a second job) a 238 x 238 eigvalsh took 673 ms with
+# OpenBLAS's default threads and 6 ms with one, and a planar2 SQP iteration (60 intervals)
+# 5.3 s and 0.61 s.
+def serial_lapack() -> bool:
+    """One OpenBLAS thread for this process and the processes it starts: sets
+    ``OPENBLAS_NUM_THREADS=1`` (read by an OpenBLAS when it is loaded: scipy's, which jax
+    loads at its first CPU decomposition) and sets one thread in every OpenBLAS already
+    loaded (numpy's; found in ``/proc/self/maps``, Linux only).  Leaves an
+    ``OPENBLAS_NUM_THREADS`` already in the environment alone.  Returns whether it set it."""
+    import ctypes
+    import os
+
+    if os.environ.get("OPENBLAS_NUM_THREADS"):
+        return False
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    try:
+        with open("/proc/self/maps") as maps:
+            loaded = {line.split()[-1] for line in maps if "openblas" in line.rsplit("/", 1)[-1]}
+    except OSError:
+        return True
+    names = ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_", "openblas_set_num_threads",
+             "openblas_set_num_threads64_")
+    for path in loaded:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in names:
+            if hasattr(lib, name):
+                getattr(lib, name)(1)
+                break
+    return True
+
+
 def _enable_x64():
     import jax
 
@@ -162,6 +199,7 @@ def _human(d: dict) -> str:
 
 def main(argv=None) -> int:
     large_thread_stacks()
+    serial_lapack()
     from ffjax.costs import BUILTIN
 
     parser = argparse.ArgumentParser(prog="ffjax", description="Optimal trajectories of free-floating space manipulators")

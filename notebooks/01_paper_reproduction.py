@@ -24,9 +24,10 @@ import os
 
 import jax
 
-from ffjax.cli import large_thread_stacks
+from ffjax.cli import large_thread_stacks, serial_lapack
 
 large_thread_stacks()  # before the first computation: XLA's compile threads need them for lemur4 (README)
+serial_lapack()  # one OpenBLAS thread: its busy-waiting threads slowed the SQP's decompositions 9x on a busy CPU
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402

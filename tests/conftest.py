@@ -1,6 +1,12 @@
 import os
 
-import jax
+from ffjax.cli import serial_lapack
+
+# One OpenBLAS thread per process (before jax loads scipy's OpenBLAS): the two workers keep
+# both cores busy, and OpenBLAS's busy-waiting threads then slowed the SQP's decompositions 9x.
+serial_lapack()
+
+import jax  # noqa: E402
 
 # Entry points enable float64; the library never does at import.
 jax.config.update("jax_enable_x64", True)

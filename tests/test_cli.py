@@ -1,6 +1,7 @@
 """The command-line contract (spec §5) and the study's input handling."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -88,3 +89,31 @@ def test_entry_point_gives_new_threads_large_stacks():
     t.start()
     t.join()
     assert sizes and sizes[0] >= THREAD_STACK_BYTES
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+def test_entry_point_runs_jax_decompositions_on_one_openblas_thread():
+    """In a fresh process (no ``OPENBLAS_NUM_THREADS``), the CLI's set-up makes every
+    OpenBLAS single-threaded: numpy's, loaded before it, and scipy's, which jax's CPU
+    decompositions load after it (its busy-waiting threads slowed the collocation SQP 9x
+    on a busy 2-core machine).  Without the set-up both report 2 threads on the 2-core
+    machine."""
+    script = (
+        "import ctypes, os\n"
+        "from ffjax.cli import serial_lapack\n"
+        "assert serial_lapack()\n"
+        "import jax, jax.numpy as jnp\n"
+        "jnp.linalg.eigvalsh(jnp.eye(4)).block_until_ready()\n"
+        "libs = {line.split()[-1] for line in open('/proc/self/maps') if 'scipy_openblas' in line.split()[-1]}\n"
+        "counts = []\n"
+        "for path in libs:\n"
+        "    lib = ctypes.CDLL(path)\n"
+        "    for name in ('scipy_openblas_get_num_threads', 'scipy_openblas_get_num_threads64_'):\n"
+        "        if hasattr(lib, name):\n"
+        "            counts.append(getattr(lib, name)())\n"
+        "print(sorted(counts))\n")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    counts = eval(out.stdout.strip().splitlines()[-1])
+    assert counts and all(c == 1 for c in counts), counts
