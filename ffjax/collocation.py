@@ -29,11 +29,10 @@ on the lemur4 paper case from the straight line: an inertia-free curvature test 
 step alone) converged in 6 iterations to a saddle of cost 0.3164 (three negative reduced
 eigenvalues, the lowest -0.40 relative); exact inertia control without restoration went to
 cost 0.1404 in 21 iterations, then its line search failed at a violation of 1.5.  The KKT
-system is solved densely by the null-space method on the complete QR of ``A^T`` that the
-inertia control needs anyway (an LU of the whole KKT matrix, 4,810 rows for lemur4, was
-dropped: on the busy 2-core CPU it took 1.8 s of an iteration, the QR 1.2 s); lemur4,
-100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line 104 iterations to
-the paper-like minimum, cost 0.131795, the same point as CasADi + IPOPT's.
+matrix is factored densely (``lu_factor``) once an iteration: with the QR its size sets
+the cost (lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line
+104 iterations in 529 s on the 2-core CPU beside another job, after about 8 min of
+compilation; the paper-like minimum, cost 0.131795, the same point as CasADi + IPOPT's).
 
 Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
 with IPOPT): with the Lagrangian ``J + mu^T c``, ``lam(t0) = d(J + mu^T c)/d x_0``,
@@ -48,7 +47,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
+from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 
 from ffjax import ocp
 from ffjax.direct import DIRECT_RESULTS
@@ -297,40 +296,28 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         return lmb[:n_def].reshape(n_int, nx), lmb[n_def:]
 
     def kkt_step(g, c, a, hl):
-        """Newton step ``d`` and new multipliers of the KKT system
-        ``[[W, A^T], [A, 0]] [d, lmb] = -[g, c]`` with ``W = hl + delta I``, solved by the
-        null-space method on a complete QR of ``A^T = [Y Z] [R; 0]``: ``d = Y p + Z q`` with
-        ``R^T p = -c``, ``(Z^T W Z) q = -Z^T (g + W Y p)`` (Cholesky) and
-        ``lmb = -R^-1 Y^T (g + W d)``.  ``delta`` is the inertia correction computed
-        exactly: ``Z^T W Z = Z^T hl Z + delta I``, so ``delta = 0`` when the smallest
-        eigenvalue ``e`` of ``Z^T hl Z`` is at least ``kappa * scale``, else
-        ``2 (kappa * scale - e)`` (the reduced Hessian then has its negative curvature
-        reflected, as IPOPT's growing ``delta`` overshoots the needed one by up to 8x).  The
-        KKT matrix then has the inertia of a minimum, ``(n, m, 0)``, and the step's
-        tangential part is a descent direction: the iteration is repelled from saddle
-        points.  (A test on the step alone, inertia-free, let the SQP converge to a saddle
-        on the lemur4 paper case, cost 0.3164.)  The QR is needed for the inertia anyway;
-        solving through it replaces an LU of the whole KKT matrix (lemur4: 4,810 rows, 1.8 s
-        against the QR's 1.2 s on the busy 2-core CPU).  Returns the step, the multipliers,
-        the solver of further right-hand sides (the second-order correction) and ``delta``."""
+        """Newton step ``d`` and new multipliers, with ``W = hl + delta I`` and ``delta`` the
+        inertia correction computed exactly: with ``Z`` an orthonormal basis of the null
+        space of ``A`` (complete QR of ``A^T``), ``Z^T W Z = Z^T hl Z + delta I``, so
+        ``delta = 0`` when the smallest eigenvalue ``e`` of ``Z^T hl Z`` is at least
+        ``kappa * scale``, else ``2 (kappa * scale - e)`` (the reduced Hessian then has its
+        negative curvature reflected, as IPOPT's growing ``delta`` overshoots the needed one
+        by up to 8x).  The KKT matrix then has the inertia of a minimum, ``(n, m, 0)``, and
+        the step's tangential part is a descent direction: the iteration is repelled from
+        saddle points.  (A test on the step alone, inertia-free, let the SQP converge to a
+        saddle on the lemur4 paper case, cost 0.3164.)  Also returns the LU factors for
+        the second-order correction."""
         n_c = c.shape[0]
         scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-        q, r = jnp.linalg.qr(a.T, mode="complete")
-        y, z, r = q[:, :n_c], q[:, n_c:], r[:n_c]
-        reduced = z.T @ (hl @ z)
-        reduced = 0.5 * (reduced + reduced.T)
-        smallest = jnp.linalg.eigvalsh(reduced)[0]
+        z = _null_space(a)
+        smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
         floor = options.curvature * scale
         delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
-        chol = cho_factor(reduced + delta * jnp.eye(reduced.shape[0], dtype=g.dtype))
-
-        def solve(g_, c_):
-            d_y = y @ solve_triangular(r, -c_, trans="T")
-            d = d_y - z @ cho_solve(chol, z.T @ (g_ + hl @ d_y + delta * d_y))
-            return d, -solve_triangular(r, y.T @ (g_ + hl @ d + delta * d))
-
-        d, lmb = solve(g, c)
-        return d, lmb, solve, delta
+        kkt = jnp.block([[hl + delta * jnp.eye(n_w, dtype=g.dtype), a.T],
+                         [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
+        lu = lu_factor(kkt)
+        sol = lu_solve(lu, -jnp.concatenate([g, c]))
+        return sol[:n_w], sol[n_w:], lu, delta
 
     def in_filter(filt, theta, phi):
         return jnp.any((theta >= filt[0]) & (phi >= filt[1]))
@@ -345,12 +332,12 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         cost, g, c, a = m
         theta_max, theta_min = bounds
         hl = _lagrangian_hessian(problem, w, *split(lmb), n_int)[nx:, nx:]
-        d, lmb_new, kkt_solve, delta = kkt_step(g, c, a, hl)
+        d, lmb_new, lu, delta = kkt_step(g, c, a, hl)
         theta = jnp.sum(jnp.abs(c))
         slope = g @ d
         w_full = w + d
         j_full, c_full = _objective_and_constraints(problem, w_full, n_int)
-        w_soc = w_full + kkt_solve(jnp.zeros(n_w, w.dtype), c_full)[0]
+        w_soc = w_full + lu_solve(lu, jnp.concatenate([jnp.zeros(n_w, w.dtype), -c_full]))[:n_w]
 
         def judge(j_t, c_t, alpha):
             th_t = jnp.sum(jnp.abs(c_t))
