@@ -8,7 +8,8 @@ chunks of at most ``--chunk`` lanes (the last one padded).  Per chunk: stage tim
 (``benchmarks/ffjax_staged.py``; the first chunk of a size includes compilation),
 converged count, lanes sent to continuation, iterations of the slowest lane.  ``--budget-s``
 stops after the chunk that crosses it (a partial size is marked ``complete: false``).
-Writes ``DIR/scaling_<backend>.json`` after every chunk.
+``--warm`` solves each size's first chunk a second time (compiled): its run time apart from
+compilation.  Writes ``DIR/scaling_<backend>.json`` after every chunk.
 """
 
 from __future__ import annotations
@@ -21,7 +22,11 @@ import resource
 import sys
 import time
 
-import jax
+from ffjax.cli import serial_lapack
+
+serial_lapack()  # as the command line does (CPU decompositions on one OpenBLAS thread)
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -41,6 +46,7 @@ def main():
     ap.add_argument("--chunk", type=int, default=10000)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--budget-s", type=float, default=1e9)
+    ap.add_argument("--warm", action="store_true", help="solve each size's first chunk again: run time without compilation")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     system = planar2()
@@ -85,6 +91,12 @@ def main():
                 json.dump(res, fh, indent=2)
             if time.perf_counter() - t_start > args.budget_s:
                 break
+        if args.warm and time.perf_counter() - t_start <= args.budget_s:
+            sub = pairs[:chunk]
+            _, tm = timed_solve(system, sub[:, :2], sub[:, 2:], 4.0, config)
+            row.update(warm_stages_s=tm, warm_pairs_per_s=len(sub) / tm["total"])
+            with open(path, "w") as fh:
+                json.dump(res, fh, indent=2)
         print(json.dumps({k: v for k, v in row.items() if k != "chunks"}), flush=True)
         if time.perf_counter() - t_start > args.budget_s:
             break
