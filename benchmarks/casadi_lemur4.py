@@ -8,7 +8,9 @@ Initial state from ``ffjax.ik.initial_state``; guess: ffjax's straight-line refe
 mesh warm-started from the previous one's solution.  Spec §6: the optimum swings theta1
 and theta3 by about 0.7 rad within 0.2 s near t = 2.95 s, so the cost is reported under
 mesh refinement.  ``--random K`` adds K random pairs of the study box (seed 0, finest mesh,
-straight-line guess).  Writes ``benchmarks/results/compare_lemur4_casadi.json``.
+straight-line guess): the first K pairs of ``ffjax study --system lemur4 --seed 0``
+(``ffjax.study.random_pairs``), so rows compare with the study's.  Writes
+``benchmarks/results/compare_lemur4_casadi.json`` (or ``--out``).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from casadi_collocation import CasadiModel, Collocation, check_dynamics  # noqa:
 
 from ffjax.ik import initial_state  # noqa: E402
 from ffjax.reference import _reference_jit  # noqa: E402
+from ffjax.study import _reachable, random_pairs  # noqa: E402
 from ffjax.system import lemur4  # noqa: E402
 
 
@@ -53,19 +56,19 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--intervals", type=int, nargs="+", default=[100, 200, 400])
     ap.add_argument("--random", type=int, default=0)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                                  "compare_lemur4_casadi.json"))
     args = ap.parse_args()
     system = lemur4()
     model = CasadiModel(system)
     check = check_dynamics(system, model)
-    rng = np.random.default_rng(1)
-    # at pitch near +-90 deg the Euler rate matrix is singular; a second check away from it
     res = dict(date=time.strftime("%Y-%m-%d %H:%M"), dynamics_check=check, paper_case=[], random=[],
                command="PYTHONPATH=. .venv/bin/python benchmarks/casadi_lemur4.py " + " ".join(sys.argv[1:]))
     start, goal = np.array([0.8, -0.1, 0.4]), np.array([0.8, -0.1, 0.6])
     x0, ref = straight(system, start, goal)
     res["cost_straight"] = float(ref.cost)
     print(json.dumps(check), "cost_straight", float(ref.cost), flush=True)
-    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "compare_lemur4_casadi.json")
+    out = args.out
     prev = None
     for n in args.intervals:
         col = Collocation(model, 4.0, n)
@@ -91,14 +94,21 @@ def main():
             json.dump(res, fh, indent=2)
     if args.random:
         col = prev[0]
-        lo, hi = np.array([0.6, -0.3, 0.3]), np.array([1.0, 0.1, 0.7])
-        for i in range(args.random):
-            st, go = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        for i, pair in enumerate(random_pairs("lemur4", args.random, 0)):
+            st, go = pair[:3], pair[3:]
+            row = dict(index=i, start=st.tolist(), goal=go.tolist())
+            if not _reachable(system, st, go):
+                row.update(reachable=False)
+                print(json.dumps(row), flush=True)
+                res["random"].append(row)
+                continue
             x0, ref = straight(system, st, go)
             t0 = time.perf_counter()
             r = col.solve(x0, go, col.guess(*(np.asarray(a) for a in (ref.t, ref.q, ref.qd, ref.u))))
-            row = dict(start=st.tolist(), goal=go.tolist(), cost_straight=float(ref.cost), singular=bool(ref.singular),
-                       cost=r["cost"], success=r["success"], iterations=r["iterations"], wall_s=time.perf_counter() - t0)
+            row.update(reachable=True, cost_straight=float(ref.cost), singular=bool(ref.singular), cost=r["cost"],
+                       reduction=1 - r["cost"] / float(ref.cost), success=r["success"], status=r["status"],
+                       iterations=r["iterations"], solve_s=r["solve_s"], wall_s=time.perf_counter() - t0,
+                       **describe(col, r["w"], model.nq))
             print(json.dumps(row), flush=True)
             res["random"].append(row)
             with open(out, "w") as fh:
