@@ -96,19 +96,15 @@ def main():
         col = prev[0]
         for i, pair in enumerate(random_pairs("lemur4", args.random, 0)):
             st, go = pair[:3], pair[3:]
-            row = dict(index=i, start=st.tolist(), goal=go.tolist())
-            if not _reachable(system, st, go):
-                row.update(reachable=False)
-                print(json.dumps(row), flush=True)
-                res["random"].append(row)
-                continue
-            x0, ref = straight(system, st, go)
-            t0 = time.perf_counter()
-            r = col.solve(x0, go, col.guess(*(np.asarray(a) for a in (ref.t, ref.q, ref.qd, ref.u))))
-            row.update(reachable=True, cost_straight=float(ref.cost), singular=bool(ref.singular), cost=r["cost"],
-                       reduction=1 - r["cost"] / float(ref.cost), success=r["success"], status=r["status"],
-                       iterations=r["iterations"], solve_s=r["solve_s"], wall_s=time.perf_counter() - t0,
-                       **describe(col, r["w"], model.nq))
+            row = dict(index=i, start=st.tolist(), goal=go.tolist(), reachable=_reachable(system, st, go))
+            if row["reachable"]:
+                x0, ref = straight(system, st, go)
+                t0 = time.perf_counter()
+                r = col.solve(x0, go, col.guess(*(np.asarray(a) for a in (ref.t, ref.q, ref.qd, ref.u))))
+                row.update(cost_straight=float(ref.cost), singular=bool(ref.singular), cost=r["cost"],
+                           reduction=1 - r["cost"] / float(ref.cost), success=r["success"], status=r["status"],
+                           iterations=r["iterations"], solve_s=r["solve_s"], wall_s=time.perf_counter() - t0,
+                           **describe(col, r["w"], model.nq))
             print(json.dumps(row), flush=True)
             res["random"].append(row)
             with open(out, "w") as fh:

@@ -40,6 +40,11 @@ from ffjax.study import _reachable, random_pairs  # noqa: E402
 from ffjax.system import planar2  # noqa: E402
 
 
+def _write(res: dict, path: str) -> None:
+    with open(path, "w") as fh:
+        json.dump(res, fh, indent=2)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000])
@@ -87,21 +92,18 @@ def main():
                 row["pairs_per_s_after_first_chunk"] = sum(c["pairs"] for c in rest) / sum(c["stages_s"]["total"] for c in rest)
             row["complete"] = done == len(pairs)
             print(json.dumps(row["chunks"][-1]), flush=True)
-            with open(path, "w") as fh:
-                json.dump(res, fh, indent=2)
+            _write(res, path)
             if time.perf_counter() - t_start > args.budget_s:
                 break
         if args.warm and time.perf_counter() - t_start <= args.budget_s:
             sub = pairs[:chunk]
-            _, tm = timed_solve(system, sub[:, :2], sub[:, 2:], 4.0, config)
-            row.update(warm_stages_s=tm, warm_pairs_per_s=len(sub) / tm["total"])
-            with open(path, "w") as fh:
-                json.dump(res, fh, indent=2)
+            out, tm = timed_solve(system, sub[:, :2], sub[:, 2:], 4.0, config)
+            row.update(warm_stages_s=tm, warm_pairs_per_s=len(sub) / tm["total"], warm_converged=int(out["converged"].sum()))
+            _write(res, path)
         print(json.dumps({k: v for k, v in row.items() if k != "chunks"}), flush=True)
         if time.perf_counter() - t_start > args.budget_s:
             break
-    with open(path, "w") as fh:
-        json.dump(res, fh, indent=2)
+    _write(res, path)
 
 
 if __name__ == "__main__":
