@@ -13,6 +13,13 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
    eigenvalue, ``CollocationResult.curvature``: Newton-type SQP converges to those too),
    it restarts from the saddle moved along the negative-curvature direction (``escapes``);
+   an SQP that stops at its iteration cap or in its line search *at* a KKT point to within
+   ``handoff_violation`` and ``handoff_stationarity`` (its own tolerances are 1e-10 and
+   1e-8) hands that point on as well: multiple shooting refines it, and its residual and
+   the open-loop replay decide ``converged`` as for every other pair (lemur4 study pair 0,
+   seed 0: 200 SQP iterations at cost 0.82284334, violation 2.2e-10, curvature +1.9e-3,
+   stationarity 4.2e-7, then 2.2e-7 after 200 more: the last digits stall, the point is
+   IPOPT's 0.822843);
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
@@ -70,6 +77,21 @@ class CollocationStage:
     escapes: int = 4
     escape_step: float = 1.0
     saddle_tol: float = 1e-6
+    # An SQP stopped short of its tolerances is handed on to multiple shooting when its
+    # max |c| and relative stationarity are within these (module docstring).
+    handoff_violation: float = 1e-8
+    handoff_stationarity: float = 1e-5
+
+
+def _near_kkt(stage: CollocationStage, res: co.CollocationResult) -> bool:
+    """Whether the SQP's point goes on to multiple shooting: converged, or stopped (at its
+    iteration cap or in its line search) within the stage's handoff tolerances."""
+    names = co.COLLOCATION_RESULTS
+    if int(res.result) == names.successful:
+        return True
+    return (int(res.result) in (names.max_steps_reached, names.line_search_failed)
+            and float(res.max_violation) <= stage.handoff_violation
+            and float(res.stationarity) <= stage.handoff_stationarity)
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -127,18 +149,17 @@ def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     ``escape_step``); a restart is kept when it converges at a lower cost.  Returns the
     kept ``_collocate`` output, the restarts made and their SQP iterations."""
     stage = static.config.collocation_stage
-    successful = co.COLLOCATION_RESULTS.successful
     iterations = 0
     for k in range(stage.escapes):
         res = collocated[0]
-        if int(res.result) != successful or float(res.curvature) >= -stage.saddle_tol:
+        if not _near_kkt(stage, res) or float(res.curvature) >= -stage.saddle_tol:
             return collocated, k, iterations
         step = (1.0 if k % 2 == 0 else -1.0) * stage.escape_step * 2.0 ** (k // 2)
         trial = _collocate(jnp.asarray(x0), jnp.asarray(goal), res.w + step * res.curvature_direction, static, d)
         iterations += int(trial[0].iterations)
         log.info("collocation: restart %d from the saddle (step %g): %s, cost %.6g, curvature %.3g", k + 1, step,
                  co.COLLOCATION_RESULTS.names[int(trial[0].result)], float(trial[0].cost), float(trial[0].curvature))
-        if int(trial[0].result) == successful and float(trial[0].cost) < float(res.cost) * (1.0 - 1e-9):
+        if _near_kkt(stage, trial[0]) and float(trial[0].cost) < float(res.cost) * (1.0 - 1e-9):
             collocated = trial
     return collocated, stage.escapes, iterations
 
@@ -154,18 +175,24 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     w0, kind = _guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), theta_goal, static, d)
     res, z0, fractions = _collocate(jnp.asarray(x0), jnp.asarray(goal), w0, static, d)
     iterations = int(res.iterations)
-    log.info("collocation: %s from %s, cost %.6g, curvature %.3g, %d SQP iterations",
-             co.COLLOCATION_RESULTS.names[int(res.result)], GUESSES[int(kind)], float(res.cost), float(res.curvature),
-             iterations)
+    log.info("collocation: %s from %s, cost %.6g, violation %.2g, stationarity %.2g, curvature %.3g, %d SQP iterations",
+             co.COLLOCATION_RESULTS.names[int(res.result)], GUESSES[int(kind)], float(res.cost),
+             float(res.max_violation), float(res.stationarity), float(res.curvature), iterations)
     (res, z0, fractions), escapes, more = _escape_saddles(static, x0, goal, (res, z0, fractions), d)
     iterations += more
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
+               collocation_violation=float(res.max_violation), collocation_stationarity=float(res.stationarity),
                collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)])
-    if int(res.result) == co.COLLOCATION_RESULTS.successful and float(res.curvature) < -stage.saddle_tol:
+    near = _near_kkt(stage, res)
+    if near and int(res.result) != co.COLLOCATION_RESULTS.successful:
+        log.info("collocation: %s within the handoff tolerances (violation %.2g, stationarity %.2g): on to multiple "
+                 "shooting", co.COLLOCATION_RESULTS.names[int(res.result)], float(res.max_violation),
+                 float(res.stationarity))
+    if near and float(res.curvature) < -stage.saddle_tol:
         log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
                     "no local minimum", float(res.curvature), escapes)
     root = None
-    if int(res.result) == co.COLLOCATION_RESULTS.successful:
+    if near:
         root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, static, d, exact=False)
         iterations += int(root.iterations)
         if int(root.result) != shooting.RESULTS.successful and bool(jnp.all(jnp.isfinite(root.z))):

@@ -1,5 +1,8 @@
 """Hermite-Simpson collocation (SQP) agrees with the PMP extremal and gives its costates."""
 
+import dataclasses
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,3 +145,25 @@ def test_solve_reaches_singular_straight_lines(solved):
     traj = sol.trajectory
     np.testing.assert_allclose(np.asarray(traj.ee_position[:, -1]), SINGULAR[:, 2:], atol=1e-8)
     assert float(np.max(np.abs(np.asarray(traj.ee_velocity[:, -1])))) <= 1e-8
+
+
+def test_handoff_of_an_sqp_stopped_short_of_its_tolerances():
+    """Which SQP points go on to multiple shooting: a converged one; one stopped by the
+    iteration cap or the line search within the handoff tolerances (lemur4 study pair 0
+    stalled at violation 2.2e-10, relative stationarity 4.2e-7: tolerances 1e-10 and 1e-8);
+    nothing outside them and nothing non-finite.  (Multiple shooting from the handed-on
+    point and the solve's residual and replay checks are tested above.)"""
+    stage, names = CONFIG.collocation_stage, co.COLLOCATION_RESULTS
+
+    def point(result, violation, stationarity):
+        return types.SimpleNamespace(result=result, max_violation=violation, stationarity=stationarity)
+
+    assert cs._near_kkt(stage, point(names.successful, 1e-11, 1e-9))
+    for stopped in (names.max_steps_reached, names.line_search_failed):
+        assert cs._near_kkt(stage, point(stopped, 2.2e-10, 4.2e-7))
+        assert cs._near_kkt(stage, point(stopped, stage.handoff_violation, stage.handoff_stationarity))
+        assert not cs._near_kkt(stage, point(stopped, 2.0 * stage.handoff_violation, 4.2e-7))
+        assert not cs._near_kkt(stage, point(stopped, 2.2e-10, 2.0 * stage.handoff_stationarity))
+        assert not cs._near_kkt(stage, point(stopped, float("nan"), 4.2e-7))
+    assert not cs._near_kkt(stage, point(names.nonfinite, 0.0, 0.0))
+    assert not cs._near_kkt(dataclasses.replace(stage, handoff_stationarity=0.0), point(names.max_steps_reached, 0.0, 1e-9))
