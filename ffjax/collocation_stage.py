@@ -146,7 +146,8 @@ def _multiple_shooting(x0: Array, goal: Array, z0: Array, fractions: Array, stat
 
 def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     """Restart the SQP from a saddle along its negative-curvature direction (``escapes``,
-    ``escape_step``); a restart is kept when it converges at a lower cost.  Returns the
+    ``escape_step``); a restart is kept when it ends at a point that goes on to multiple
+    shooting (``_near_kkt``) at a lower cost.  Returns the
     kept ``_collocate`` output, the restarts made and their SQP iterations."""
     stage = static.config.collocation_stage
     iterations = 0
