@@ -186,9 +186,8 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
                collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)])
     near = _near_kkt(stage, res)
     if near and int(res.result) != co.COLLOCATION_RESULTS.successful:
-        log.info("collocation: %s within the handoff tolerances (violation %.2g, stationarity %.2g): on to multiple "
-                 "shooting", co.COLLOCATION_RESULTS.names[int(res.result)], float(res.max_violation),
-                 float(res.stationarity))
+        log.info("collocation: %s, within the handoff tolerances: on to multiple shooting",
+                 co.COLLOCATION_RESULTS.names[int(res.result)])
     if near and float(res.curvature) < -stage.saddle_tol:
         log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
                     "no local minimum", float(res.curvature), escapes)
