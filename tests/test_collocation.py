@@ -53,7 +53,7 @@ def solved(no_persistent_cache):
     assert bool(sol.converged) and fs.PATHS[int(sol.path)] == "single_shooting"
     x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]
     p = fs.make_problem(SYSTEM, jnp.asarray(x0), jnp.asarray(GOAL), 4.0)
-    d = jnp.asarray(4.0)
+    d = jnp.asarray(4.0, jnp.float64)  # as the solve passes it (a weak-typed 4.0 would compile the stage again)
     w0, kind = cs._guess(p.x0, jnp.asarray(START), p.goal, jnp.asarray(inverse_kinematics(SYSTEM, GOAL)), STATIC, d)
     assert cs.GUESSES[int(kind)] == "straight_line_1"
     res, z_graded, fractions = cs._collocate(p.x0, p.goal, w0, STATIC, d)
@@ -108,7 +108,8 @@ def test_multipliers_are_the_costates(solved):
     z_col = jnp.concatenate([res.lam0, res.nu])
     z_star = jnp.asarray(sol.unknowns)
     assert float(jnp.max(jnp.abs(z_col - z_star))) <= 1e-4 * float(jnp.max(jnp.abs(z_star)))
-    root = fs._shoot(p.x0[None], p.goal[None], z_col[None], STATIC)  # the solve's own (compiled) fast path
+    # The solve's own compiled fast path: called with the solve's arguments (no recompilation).
+    root = fs._shoot(p.x0[None], p.goal[None], z_col[None], STATIC, None, None)
     assert int(root.result[0]) == shooting.RESULTS.successful and int(root.iterations[0]) <= 2
 
 
@@ -117,7 +118,7 @@ def test_graded_multiple_shooting_from_the_collocation(solved):
     t, _, _ = co.trajectory_samples(p, res, INTERVALS)
     assert bool(jnp.all(jnp.diff(t) >= 0))
     assert bool(jnp.all(jnp.diff(fractions) > 0)) and float(fractions[0]) == 0.0 and float(fractions[-1]) == 1.0
-    root = cs._multiple_shooting(p.x0, p.goal, z0, fractions, STATIC, jnp.asarray(4.0), exact=False)
+    root = cs._multiple_shooting(p.x0, p.goal, z0, fractions, STATIC, jnp.asarray(4.0, jnp.float64), exact=False)
     assert int(root.result) == shooting.RESULTS.successful and int(root.iterations) <= 6
     z_ss = ms.single_shooting_unknowns(p, root.z, SEGMENTS)
     z_star = jnp.asarray(sol.unknowns)

@@ -9,13 +9,21 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.py"))
+# Each notebook runs on the pytest-xdist worker of the test file that compiles the same
+# programs (same solver options, pair and batch size), so its subprocess finds them in that
+# worker's persistent cache (conftest) instead of compiling them again: 01's quick study is
+# test_study.py's (chunks of 2, 100 steps, fast path only), 02's costs are test_costs.py's,
+# 03's free-time solve and scan are test_free_time.py's, 04's multi-start (batches of 4)
+# is test_solver.py's and test_multistart.py's.
+GROUPS = {"01": "study", "02": "costs", "03": "free_time", "04": "solver"}
 
 
 def test_all_four_notebooks_exist():
     assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04"]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", [pytest.param(p, id=p.stem, marks=pytest.mark.xdist_group(GROUPS.get(p.stem[:2], "notebooks")))
+                                  for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path):
     env = dict(os.environ, FFJAX_NOTEBOOK_QUICK="1", FFJAX_NOTEBOOK_OUT=str(tmp_path), MPLBACKEND="Agg",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
