@@ -1,14 +1,10 @@
 """Multi-start: perturbed guesses per pair in one vmapped batch, the best extremal kept."""
 
 import numpy as np
-import pytest
 
 from ffjax import solution as fs
 from ffjax.multistart import solve_multistart
 from ffjax.system import planar2
-
-# On the worker of test_solver.py: its compiled batch-4 stages are reused (persistent cache).
-pytestmark = pytest.mark.xdist_group("solver")
 
 SYSTEM = planar2()
 CONFIG = fs.SingleShooting(steps=100, reference_steps=50)

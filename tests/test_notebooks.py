@@ -13,9 +13,10 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.py"))
 # programs (same solver options, pair and batch size), so its subprocess finds them in that
 # worker's persistent cache (conftest) instead of compiling them again: 01's quick study is
 # test_study.py's (chunks of 2, 100 steps, fast path only), 02's costs are test_costs.py's,
-# 03's free-time solve and scan are test_free_time.py's, 04's multi-start (batches of 4)
-# is test_solver.py's and test_multistart.py's.
-GROUPS = {"01": "study", "02": "costs", "03": "free_time", "04": "solver"}
+# 03's free-time solve and scan are test_free_time.py's; 04 (a study, then a multi-start)
+# is on 01's worker: in test_solver.py's group it ran before that file (collection order)
+# and compiled its batch-4 stages and the study programs again (616 s instead of 137 s).
+GROUPS = {"01": "study", "02": "costs", "03": "free_time", "04": "study"}
 
 
 def test_all_four_notebooks_exist():
