@@ -14,7 +14,8 @@ with ``x_0 = x0`` fixed.  Unknowns are ordered node by node, ``[x_0, u_0, um_0, 
 (``x_0`` dropped), so interval ``k`` touches one contiguous slice of ``2 n_x + 3 n_u``
 unknowns and the constraint Jacobian and the Lagrangian's Hessian are assembled from
 per-interval blocks computed for all intervals at once (``vmap``: Jacobians by forward-mode
-autodiff, Hessians by central differences of the autodiff gradient, ``HESSIAN_STEP``).
+autodiff, Hessians by central differences of the Lagrangian's
+gradient, ``HESSIAN_STEP``; :func:`_derivatives`, called once an iteration).
 
 Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian,
 with exact inertia control: the smallest eigenvalue of the reduced Hessian (on the null
@@ -186,35 +187,6 @@ def objective(problem: ocp.Problem, w: Array, intervals: int) -> Array:
     return _objective_and_constraints(problem, w, intervals)[0]
 
 
-def _first_derivatives(problem: ocp.Problem, w: Array, intervals: int):
-    """Cost, its gradient, the constraints and their Jacobian over the extended unknowns
-    (with ``x_0``), assembled densely from per-interval blocks."""
-    nx, _, block, n_ext = _sizes(problem, intervals)
-    h, t = _mesh(problem, intervals)
-    idx = _slices(problem, intervals)
-    v = _extended(problem, w)[idx]
-
-    def local(tk, vk):
-        def stacked(vv):
-            defect, cost = _interval(problem, h, tk, vv)
-            return jnp.concatenate([defect, cost[None]])
-
-        val, jac = value_and_jacobian(stacked, vk)
-        return val[:nx], val[nx], jac[:nx], jac[nx]
-
-    defect, cost, jac, grad = jax.vmap(local)(t, v)
-    fin = slice(intervals * block, intervals * block + nx)
-    x_n = _extended(problem, w)[fin]
-    psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
-    psi, dpsi = psi_fn(x_n), jax.jacfwd(psi_fn)(x_n)
-    g = jnp.zeros(n_ext, w.dtype).at[idx].add(grad)
-    n_def = intervals * nx
-    rows = jnp.arange(n_def).reshape(intervals, nx)
-    a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
-    a = a.at[n_def:, fin].set(dpsi)
-    return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a
-
-
 # Relative step of the central differences of the autodiff gradient that give the
 # per-interval Hessians (error about 1e-10 relative on planar2).  Exact second derivatives
 # (``jax.hessian`` of an interval) took 59 s to compile for planar2 (one interval) against
@@ -222,31 +194,56 @@ def _first_derivatives(problem: ocp.Problem, w: Array, intervals: int):
 HESSIAN_STEP = 6e-6
 
 
-def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int) -> Array:
-    """Hessian of ``J + sum_k mu_k^T defect_k + nu^T psi`` over the extended unknowns:
-    central differences of the autodiff gradient per interval (``HESSIAN_STEP``), psi's
-    term by ``jax.hessian``."""
+def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int):
+    """Cost, its gradient, the constraints, their Jacobian and the Hessian of the Lagrangian
+    ``J + sum_k mu_k^T defect_k + nu^T psi``, over the extended unknowns (with ``x_0``),
+    assembled densely from per-interval blocks.
+
+    Per interval: the Jacobian of ``[defect, cost]`` by forward mode (all tangents in one
+    ``vmap``, the primal shared) and the Hessian's rows as central differences
+    (``HESSIAN_STEP``) of the reverse-mode gradient of ``cost + mu_k^T defect`` at
+    ``v +- eps_i e_i`` (both signs in one ``vmap``).  The SQP measures each iterate by one
+    call, so its program holds each derivative once; before, the Jacobian and the Hessian
+    were traced twice (the iteration and the final curvature) and the cost and constraints
+    three times (the line search): planar2, 20 intervals, 2-core CPU, the collocation
+    stage's lowering and compilation took 405 s then and 201 s now (each beside another
+    compilation).  All derivatives as reverse-mode passes in one ``vmap`` (the Jacobian's
+    rows from unit cotangents) compiled faster still (121 s) but ran 2.2x slower on lemur4
+    (30.2 s against 13.5 s a call, 100 intervals).  psi's terms by ``jax.jacfwd`` and ``jax.hessian``."""
     nx, _, block, n_ext = _sizes(problem, intervals)
     h, t = _mesh(problem, intervals)
     idx = _slices(problem, intervals)
     v = _extended(problem, w)[idx]
+    nv = v.shape[1]
 
     def local(tk, vk, mk):
-        def lagrangian(vv):
+        def stacked(vv):
             defect, cost = _interval(problem, h, tk, vv)
-            return cost + jnp.dot(mk, defect)
+            return jnp.concatenate([defect, cost[None]])
 
-        grad = jax.grad(lagrangian)
+        def lagrangian(vv):
+            val = stacked(vv)
+            return val[nx] + jnp.dot(mk, val[:nx])
+
+        val, jac = value_and_jacobian(stacked, vk)
         eps = HESSIAN_STEP * jnp.maximum(1.0, jnp.abs(vk))
-        rows = jax.vmap(lambda e: grad(vk + e) - grad(vk - e))(jnp.diag(eps)) / (2.0 * eps[:, None])
-        return 0.5 * (rows + rows.T)
+        rows = jax.vmap(lambda e: jax.grad(lagrangian)(vk + e))(jnp.concatenate([jnp.diag(eps), -jnp.diag(eps)]))
+        diff = (rows[:nv] - rows[nv:]) / (2.0 * eps[:, None])
+        return val[:nx], val[nx], jac[:nx], jac[nx], 0.5 * (diff + diff.T)
 
-    hess = jax.vmap(local)(t, v, mu)
+    defect, cost, jac, grad, hess = jax.vmap(local)(t, v, mu)
     fin = slice(intervals * block, intervals * block + nx)
     x_n = _extended(problem, w)[fin]
-    hpsi = jax.hessian(lambda xx: jnp.dot(nu, ocp.terminal_function(problem, xx)))(x_n)
+    psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
+    psi, dpsi = psi_fn(x_n), jax.jacfwd(psi_fn)(x_n)
+    hpsi = jax.hessian(lambda xx: jnp.dot(nu, psi_fn(xx)))(x_n)
+    g = jnp.zeros(n_ext, w.dtype).at[idx].add(grad)
+    n_def = intervals * nx
+    rows = jnp.arange(n_def).reshape(intervals, nx)
+    a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
+    a = a.at[n_def:, fin].set(dpsi)
     hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(hess)
-    return hl.at[fin, fin].add(hpsi)
+    return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a, hl.at[fin, fin].add(hpsi)
 
 
 def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int) -> tuple[Array, Array]:
@@ -259,8 +256,11 @@ def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, interv
     which the cost decreases.  A Newton-type SQP converges to saddles as readily as to
     minima (the lemur4 paper case from the straight line: README, Known limits)."""
     nx = problem.n_state
-    a = _first_derivatives(problem, w, intervals)[3][:, nx:]
-    hl = _lagrangian_hessian(problem, w, mu, nu, intervals)[nx:, nx:]
+    _, _, _, a, hl = _derivatives(problem, w, mu, nu, intervals)
+    return _reduced_eigh(a[:, nx:], hl[nx:, nx:])
+
+
+def _reduced_eigh(a: Array, hl: Array) -> tuple[Array, Array]:
     z = _null_space(a)
     eig, vec = jnp.linalg.eigh(z.T @ hl @ z)
     return eig, z @ vec
@@ -328,19 +328,21 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         filter and makes enough progress in either the infeasibility ``theta = |c|_1`` or
         the cost; near feasibility a descent step must pass Armijo on the cost instead
         (an "f-type" step, which leaves the filter unchanged).  The first trial of a step
-        that does not lower ``theta`` is the second-order correction of the full step."""
-        cost, g, c, a = m
+        that does not lower ``theta`` is the second-order correction of the full step.
+
+        Where no trial is acceptable, feasibility restoration (IPOPT's phase, simplified):
+        the minimum-norm Gauss-Newton step on ``c``, ``-A^T (A A^T)^-1 c``, halved until
+        ``theta`` passes Armijo's rule (its slope along the step is ``-theta``); the current
+        point enters the filter, so the search cannot return to it, and the multipliers are
+        kept.  Every trial (full step, correction, backtracking, restoration) is one pass of
+        a single loop, so the program holds the cost and constraints once."""
+        cost, g, c, a, hl = m
         theta_max, theta_min = bounds
-        hl = _lagrangian_hessian(problem, w, *split(lmb), n_int)[nx:, nx:]
         d, lmb_new, lu, delta = kkt_step(g, c, a, hl)
         theta = jnp.sum(jnp.abs(c))
         slope = g @ d
-        w_full = w + d
-        j_full, c_full = _objective_and_constraints(problem, w_full, n_int)
-        w_soc = w_full + lu_solve(lu, jnp.concatenate([jnp.zeros(n_w, w.dtype), -c_full]))[:n_w]
 
-        def judge(j_t, c_t, alpha):
-            th_t = jnp.sum(jnp.abs(c_t))
+        def judge(j_t, th_t, alpha):
             ok_shape = jnp.isfinite(j_t) & jnp.isfinite(th_t) & (th_t <= theta_max) & ~in_filter(filt, th_t, j_t)
             switching = (slope < 0) & (alpha * (-slope) ** 2.3 > theta**1.1) & (theta <= theta_min)
             armijo = j_t <= cost + 1e-4 * alpha * slope
@@ -348,102 +350,110 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             ok = ok_shape & jnp.where(switching, armijo, progress)
             return ok, ok & ~switching  # accepted, augment the filter
 
-        ok_full, aug_full = judge(j_full, c_full, 1.0)
-        use_soc = ~ok_full & (jnp.sum(jnp.abs(c_full)) >= theta)
+        # Phases: FULL the full step; SEARCH trial i = 0 the second-order correction (when
+        # the full step did not lower theta), then w + d / 2^i; RESTORE w + d_r / 2^i;
+        # FAILED (no acceptable point: w is kept, line_search_failed).
+        full, search, restore, failed = range(4)
 
-        # Trials: 0 the second-order correction (when use_soc), then w + d / 2^i, i = 1, 2, ...
-        def trial_point(i):
-            return jnp.where(i == 0, w_soc, w + 0.5**i * d), jnp.where(i == 0, 1.0, 0.5**i)
+        def trial(s):
+            phase, i, _, _, w_soc, d_r, _ = s
+            scale = 0.5 ** i.astype(w.dtype)
+            point = jnp.where(phase == full, w + d, jnp.where(phase == restore, w + scale * d_r,
+                                                                jnp.where(i == 0, w_soc, w + scale * d)))
+            return point, jnp.where((phase == full) | (i == 0), 1.0, scale)
 
-        def search_cond(s):
-            return ~s[1] & (s[0] <= options.max_backtracks)
+        def trial_cond(s):
+            return ~s[2] & (s[0] != failed)
 
-        def search_body(s):
-            point, alpha = trial_point(s[0])
-            ok, aug = judge(*_objective_and_constraints(problem, point, n_int), alpha)
-            return s[0] + 1, ok, aug
+        def trial_body(s):
+            phase, i, _, _, w_soc, d_r, _ = s
+            point, alpha = trial(s)
+            j_t, c_t = _objective_and_constraints(problem, point, n_int)
+            th_t = jnp.sum(jnp.abs(c_t))
+            ok, aug = judge(j_t, th_t, alpha)
+            restored = jnp.isfinite(th_t) & (th_t <= (1 - 1e-4 * alpha) * theta)
+            ok, aug = jnp.where(phase == restore, restored, ok), jnp.where(phase == restore, restored, aug)
+            to_search = (phase == full) & ~ok
+            w_soc = jax.lax.cond(to_search & (th_t >= theta), lambda: point + lu_solve(lu, jnp.concatenate(
+                [jnp.zeros(n_w, w.dtype), -c_t]))[:n_w], lambda: w_soc)
+            to_restore = (phase == search) & ~ok & (i >= options.max_backtracks)
+            d_r = jax.lax.cond(to_restore, lambda: -a.T @ cho_solve(cho_factor(a @ a.T), c), lambda: d_r)
+            ends = (phase == restore) & ~ok & (i >= options.max_backtracks)
+            phase_next = jnp.where(ok, phase, jnp.where(to_search, search, jnp.where(
+                to_restore, restore, jnp.where(ends, failed, phase))))
+            i_next = jnp.where(ok, i, jnp.where(to_search, jnp.where(th_t >= theta, 0, 1),
+                                                jnp.where(to_restore, 0, i + 1)))
+            return phase_next, i_next, ok, aug, w_soc, d_r, alpha
 
-        n_trials, ok_search, aug_search = jax.lax.cond(
-            ok_full, lambda: (1, True, aug_full),
-            lambda: jax.lax.while_loop(search_cond, search_body, (jnp.where(use_soc, 0, 1), False, False)))
-        point, alpha = trial_point(n_trials - 1)
-        searched = ok_full | ok_search
-
-        def restore():
-            """Feasibility restoration (IPOPT's phase, simplified) where the search finds no
-            acceptable point: the minimum-norm Gauss-Newton step on ``c``,
-            ``-A^T (A A^T)^-1 c``, halved until ``theta`` passes Armijo's rule (its slope
-            along the step is ``-theta``); the current point enters the filter, so the
-            search cannot return to it.  The multipliers are kept."""
-            d_r = -a.T @ cho_solve(cho_factor(a @ a.T), c)
-
-            def r_cond(s):
-                return ~s[1] & (s[0] <= options.max_backtracks)
-
-            def r_body(s):
-                step = 0.5 ** s[0]
-                th = jnp.sum(jnp.abs(_objective_and_constraints(problem, w + step * d_r, n_int)[1]))
-                return s[0] + 1, jnp.isfinite(th) & (th <= (1 - 1e-4 * step) * theta)
-
-            n_r, ok_r = jax.lax.while_loop(r_cond, r_body, (0, False))
-            return w + 0.5 ** (n_r - 1) * d_r, ok_r
-
-        w_rest, restored = jax.lax.cond(searched, lambda: (w, False), restore)
-        accepted = searched | restored
-        # A failed search and restoration keep w (line_search_failed).
-        w_next = jnp.where(ok_full, w_full, jnp.where(ok_search, point, jnp.where(restored, w_rest, w)))
-        alpha = jnp.where(ok_full, 1.0, jnp.where(ok_search, alpha, 0.0))
-        augment = (jnp.where(ok_full, aug_full, aug_search) & searched) | restored
+        s = (jnp.asarray(full, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False), jnp.asarray(False), w, jnp.zeros_like(w),
+             jnp.asarray(1.0, w.dtype))
+        phase, i, accepted, augment, w_soc, d_r, alpha = jax.lax.while_loop(trial_cond, trial_body, s)
+        point, _ = trial((phase, i, accepted, augment, w_soc, d_r, alpha))
+        w_next = jnp.where(accepted, point, w)
+        # The multipliers follow the step (not a restoration's: alpha 0).
+        alpha = jnp.where(accepted & (phase != restore), alpha, 0.0)
         slot = n_filt % filt.shape[1]
         entry = jnp.stack([(1 - 1e-5) * theta, cost - 1e-5 * theta])
+        augment = accepted & augment
         filt = jnp.where(augment, filt.at[:, slot].set(entry), filt)
         return w_next, lmb + alpha * (lmb_new - lmb), delta, filt, n_filt + augment.astype(n_filt.dtype), accepted
 
     def body(state):
-        """Measure the iterate; stop (converged, out of iterations, non-finite) or move.
-        The first multipliers are the least-squares ones, ``argmin |grad J + A^T lmb|``."""
-        w, lmb, delta, filt, n_filt, bounds, it, _, _ = state  # delta: the last inertia correction
-        cost, g, c, a = _first_derivatives(problem, w, n_int)
-        g, a = g[nx:], a[:, nx:]
+        """Measure the iterate (all derivatives in one pass, ``_derivatives``); stop
+        (converged, out of iterations, non-finite) or move.  The pass before the first
+        iteration (``it = -1``) only sets the first multipliers, the least-squares ones
+        ``argmin |grad J + A^T lmb|``, and the filter's bounds: the Lagrangian's Hessian
+        needs them, so iteration 0 measures ``w0`` again."""
+        w, lmb, delta, filt, n_filt, bounds, it, _, _, _ = state  # delta: the last inertia correction
+        cost, g_ext, c, a_ext, hl = _derivatives(problem, w, *split(lmb), n_int)
+        g, a, hl = g_ext[nx:], a_ext[:, nx:], hl[nx:, nx:]
         theta = jnp.sum(jnp.abs(c))
-        lmb, bounds = jax.lax.cond(it == 0, lambda: (-cho_solve(cho_factor(a @ a.T), a @ g),
-                                                     (1e4 * jnp.maximum(1.0, theta), 1e-4 * jnp.maximum(1.0, theta))),
-                                   lambda: (lmb, bounds))
         atl = a.T @ lmb
         viol = jnp.max(jnp.abs(c))
         stat = jnp.max(jnp.abs(g + atl)) / jnp.maximum(jnp.maximum(jnp.max(jnp.abs(g)), jnp.max(jnp.abs(atl))), 1e-300)
         finite = jnp.isfinite(viol) & jnp.isfinite(stat) & jnp.all(jnp.isfinite(w))
         converged = (viol <= options.tol) & (stat <= options.stationarity_tol)
-        stop = converged | ~finite | (it >= options.max_iterations)
-        w, lmb, delta, filt, n_filt, accepted = jax.lax.cond(
-            stop, lambda: (w, lmb, delta, filt, n_filt, True),
-            lambda: move(w, lmb, filt, n_filt, bounds, (cost, g, c, a)))
-        result = jnp.where(converged, COLLOCATION_RESULTS.successful,
-                           jnp.where(~finite, COLLOCATION_RESULTS.nonfinite,
-                                     jnp.where(it >= options.max_iterations, COLLOCATION_RESULTS.max_steps_reached,
-                                               jnp.where(accepted, -1, COLLOCATION_RESULTS.line_search_failed))))
-        return w, lmb, delta, filt, n_filt, bounds, it + jnp.where(stop, 0, 1), result, (cost, viol, stat)
+        first = it < 0
+        stop = ~first & (converged | ~finite | (it >= options.max_iterations))
+
+        def start():
+            lmb_ls = -cho_solve(cho_factor(a @ a.T), a @ g)
+            return (w, lmb_ls, delta, filt, n_filt, (1e4 * jnp.maximum(1.0, theta), 1e-4 * jnp.maximum(1.0, theta)),
+                    jnp.asarray(True))
+
+        def step():
+            w_t, lmb_t, delta_t, filt_t, n_filt_t, accepted_t = move(w, lmb, filt, n_filt, bounds, (cost, g, c, a, hl))
+            return w_t, lmb_t, delta_t, filt_t, n_filt_t, bounds, accepted_t
+
+        def keep():
+            return w, lmb, delta, filt, n_filt, bounds, jnp.asarray(True)
+
+        w, lmb, delta, filt, n_filt, bounds, accepted = jax.lax.cond(
+            first, start, lambda: jax.lax.cond(stop, keep, step))
+        result = jnp.where(first, -1, jnp.where(
+            converged, COLLOCATION_RESULTS.successful,
+            jnp.where(~finite, COLLOCATION_RESULTS.nonfinite,
+                      jnp.where(it >= options.max_iterations, COLLOCATION_RESULTS.max_steps_reached,
+                                jnp.where(accepted, -1, COLLOCATION_RESULTS.line_search_failed)))))
+        return (w, lmb, delta, filt, n_filt, bounds, it + jnp.where(stop, 0, 1), result, (cost, viol, stat),
+                (g_ext, a_ext, hl))
 
     zero = jnp.zeros((), w0.dtype)
     lmb0 = jnp.zeros(n_def + problem.n_terminal, w0.dtype)
     filt = jnp.full((2, options.filter_size), jnp.inf, w0.dtype)
-    state = (w0, lmb0, zero, filt, jnp.zeros((), jnp.int32), (zero, zero), jnp.zeros((), jnp.int32), jnp.asarray(-1),
-             (zero, zero, zero))
-    w, lmb, *_, it, result, (cost, viol, stat) = jax.lax.while_loop(lambda s: s[7] < 0, body, state)
+    n_c = lmb0.shape[0]
+    measured = (jnp.zeros(n_w + nx, w0.dtype), jnp.zeros((n_c, n_w + nx), w0.dtype), jnp.zeros((n_w, n_w), w0.dtype))
+    state = (w0, lmb0, zero, filt, jnp.zeros((), jnp.int32), (zero, zero), jnp.full((), -1, jnp.int32), jnp.asarray(-1),
+             (zero, zero, zero), measured)
+    w, lmb, *_, it, result, (cost, viol, stat), (g_ext, a_ext, hl) = jax.lax.while_loop(lambda s: s[7] < 0, body, state)
     mu, nu = split(lmb)
-    lam0 = jax.grad(lambda x0: _lagrangian_head(problem, x0, w, mu[0], n_int))(problem.x0.astype(w.dtype))
-    eig, vec = reduced_hessian(problem, w, mu, nu, n_int)
+    # At the last measured point (the loop stops without moving): lam(t0) = d(J + mu^T c)/d x_0
+    # from the x_0 columns, and the reduced Hessian.
+    lam0 = g_ext[:nx] + a_ext[:, :nx].T @ lmb
+    eig, vec = _reduced_eigh(a_ext[:, nx:], hl)
     return CollocationResult(w=w, mu=mu, nu=nu, lam0=lam0, cost=cost, max_violation=viol, stationarity=stat,
                              iterations=it, result=result, curvature=eig[0] / jnp.maximum(jnp.max(jnp.abs(eig)), 1e-300),
                              curvature_direction=vec[:, 0])
-
-
-def _lagrangian_head(problem: ocp.Problem, x0: Array, w: Array, mu0: Array, intervals: int) -> Array:
-    """``cost_0 + mu_0^T defect_0`` as a function of ``x_0`` (the only terms that hold it)."""
-    h, _ = _mesh(problem, intervals)
-    v = jnp.concatenate([x0, w])[_slices(problem, intervals)[0]]
-    defect, cost = _interval(problem, h, jnp.zeros((), w.dtype), v)
-    return cost + jnp.dot(mu0, defect)
 
 
 def trajectory_samples(problem: ocp.Problem, res: CollocationResult, intervals: int):

@@ -62,10 +62,17 @@ def solved(no_persistent_cache):
 
 @pytest.fixture(scope="module")
 def lagrangian_gradient(solved):
-    """``grad_w (J + lmb^T c)(w, lmb)`` by reverse mode through the plain functions,
-    independent of the dense per-interval assembly the solver uses."""
+    """``grad_w (J + lmb^T c)(w, lmb)`` by reverse mode through the plain cost and
+    constraints (one evaluation of both: ``objective`` plus ``constraints`` would hold the
+    intervals twice in the program), independent of the dense per-interval assembly the
+    solver uses."""
     p = solved[0]
-    return jax.jit(jax.grad(lambda w, lmb: co.objective(p, w, INTERVALS) + lmb @ co.constraints(p, w, INTERVALS)))
+
+    def lagrangian(w, lmb):
+        cost, c = co._objective_and_constraints(p, w, INTERVALS)
+        return cost + lmb @ c
+
+    return jax.jit(jax.grad(lagrangian))
 
 
 def test_sqp_converges_to_a_kkt_point(solved, lagrangian_gradient):
