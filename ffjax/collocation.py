@@ -209,7 +209,8 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
     stage's lowering and compilation took 405 s then and 201 s now (each beside another
     compilation).  All derivatives as reverse-mode passes in one ``vmap`` (the Jacobian's
     rows from unit cotangents) compiled faster still (121 s) but ran 2.2x slower on lemur4
-    (30.2 s against 13.5 s a call, 100 intervals).  psi's terms by ``jax.jacfwd`` and ``jax.hessian``."""
+    (30.2 s against 13.5 s a call, 100 intervals).  psi's terms by ``jax.jacfwd`` and
+    ``jax.hessian``."""
     nx, _, block, n_ext = _sizes(problem, intervals)
     h, t = _mesh(problem, intervals)
     idx = _slices(problem, intervals)
@@ -350,9 +351,9 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             ok = ok_shape & jnp.where(switching, armijo, progress)
             return ok, ok & ~switching  # accepted, augment the filter
 
-        # Phases: FULL the full step; SEARCH trial i = 0 the second-order correction (when
-        # the full step did not lower theta), then w + d / 2^i; RESTORE w + d_r / 2^i;
-        # FAILED (no acceptable point: w is kept, line_search_failed).
+        # Phases: ``full`` the full step; ``search`` trial i = 0 the second-order correction
+        # (when the full step did not lower theta), then w + d / 2^i; ``restore`` w + d_r / 2^i;
+        # ``failed`` (no acceptable point: w is kept, line_search_failed).
         full, search, restore, failed = range(4)
 
         def trial(s):
@@ -385,8 +386,8 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
                                                 jnp.where(to_restore, 0, i + 1)))
             return phase_next, i_next, ok, aug, w_soc, d_r, alpha
 
-        s = (jnp.asarray(full, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False), jnp.asarray(False), w, jnp.zeros_like(w),
-             jnp.asarray(1.0, w.dtype))
+        s = (jnp.asarray(full, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False), jnp.asarray(False), w,
+             jnp.zeros_like(w), jnp.asarray(1.0, w.dtype))
         phase, i, accepted, augment, w_soc, d_r, alpha = jax.lax.while_loop(trial_cond, trial_body, s)
         point, _ = trial((phase, i, accepted, augment, w_soc, d_r, alpha))
         w_next = jnp.where(accepted, point, w)
