@@ -357,7 +357,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         full, search, restore, failed = range(4)
 
         def trial(s):
-            phase, i, _, _, w_soc, d_r, _ = s
+            phase, i, _, _, w_soc, d_r = s
             scale = 0.5 ** i.astype(w.dtype)
             point = jnp.where(phase == full, w + d, jnp.where(phase == restore, w + scale * d_r,
                                                                 jnp.where(i == 0, w_soc, w + scale * d)))
@@ -367,7 +367,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             return ~s[2] & (s[0] != failed)
 
         def trial_body(s):
-            phase, i, _, _, w_soc, d_r, _ = s
+            phase, i, _, _, w_soc, d_r = s
             point, alpha = trial(s)
             j_t, c_t = _objective_and_constraints(problem, point, n_int)
             th_t = jnp.sum(jnp.abs(c_t))
@@ -384,18 +384,18 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
                 to_restore, restore, jnp.where(ends, failed, phase))))
             i_next = jnp.where(ok, i, jnp.where(to_search, jnp.where(th_t >= theta, 0, 1),
                                                 jnp.where(to_restore, 0, i + 1)))
-            return phase_next, i_next, ok, aug, w_soc, d_r, alpha
+            return phase_next, i_next, ok, aug, w_soc, d_r  # aug implies ok
 
         s = (jnp.asarray(full, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False), jnp.asarray(False), w,
-             jnp.zeros_like(w), jnp.asarray(1.0, w.dtype))
-        phase, i, accepted, augment, w_soc, d_r, alpha = jax.lax.while_loop(trial_cond, trial_body, s)
-        point, _ = trial((phase, i, accepted, augment, w_soc, d_r, alpha))
+             jnp.zeros_like(w))
+        s = jax.lax.while_loop(trial_cond, trial_body, s)
+        phase, _, accepted, augment = s[:4]
+        point, alpha = trial(s)
         w_next = jnp.where(accepted, point, w)
         # The multipliers follow the step (not a restoration's: alpha 0).
         alpha = jnp.where(accepted & (phase != restore), alpha, 0.0)
         slot = n_filt % filt.shape[1]
         entry = jnp.stack([(1 - 1e-5) * theta, cost - 1e-5 * theta])
-        augment = accepted & augment
         filt = jnp.where(augment, filt.at[:, slot].set(entry), filt)
         return w_next, lmb + alpha * (lmb_new - lmb), delta, filt, n_filt + augment.astype(n_filt.dtype), accepted
 
