@@ -81,6 +81,11 @@ class SingleShooting:
     check_tol: float = 1e-6  # m and m/s
     robust: bool = True  # continuation for singular or failed lanes
     continuation_steps: int = 3
+    # Lanes per call of the continuation (only the lanes still in it are shot at each
+    # stage).  None: the whole batch in one call; k: calls of k lanes; "auto": the whole
+    # batch on a CPU (pairs are shot in sequence there, padding lanes cost nothing),
+    # a quarter of it otherwise (every lane of a vmap runs until the slowest stops).
+    continuation_group: int | None | str = "auto"
     # Pairs shot side by side.  None: the whole batch in one vmap, where every lane runs
     # until the slowest stops (right on a GPU, whose lanes are nearly free).  k: groups of
     # k pairs in sequence (lax.map), so a slow pair holds only its own group.  "auto": 1 on
@@ -97,6 +102,11 @@ class SingleShooting:
     # "never".  On lemur4, steps must resolve the fast swing: use 400 (README).
     collocation: str = "spatial"
     collocation_stage: CollocationStage = CollocationStage()
+
+    def __post_init__(self):
+        group = self.continuation_group
+        if not (group is None or group == "auto" or (isinstance(group, int) and not isinstance(group, bool) and group >= 1)):
+            raise ValueError(f"SingleShooting.continuation_group must be an integer >= 1, None or 'auto', got {group!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -588,38 +598,83 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, np.repeat(a[:1], n - a.shape[0], axis=0)], axis=0) if a.shape[0] < n else a
 
 
+def _continuation_width(config: SingleShooting, b: int) -> int:
+    """Lanes per call of the continuation's stages (``SingleShooting.continuation_group``)."""
+    group = config.continuation_group
+    if group == "auto":
+        return b if jax.default_backend() == "cpu" else -(-b // 4)
+    return b if group is None else min(group, b)
+
+
+def _in_padded_groups(stage, width: int, lanes: np.ndarray, *arrays, nan_padded: int | None = None):
+    """``stage(*arrays[lanes])`` (host arrays, leading lane axis, ``None`` passed through)
+    in calls of ``width`` lanes, the last padded with copies of its first lane (with NaN in
+    ``arrays[nan_padded]``): one compilation for every call.  Returns the outputs for
+    ``lanes`` as host arrays."""
+    parts = []
+    for lo in range(0, lanes.shape[0], width):
+        idx = lanes[lo:lo + width]
+        args = [None if a is None else _pad(a[idx], width) for a in arrays]
+        if nan_padded is not None:
+            args[nan_padded][idx.shape[0]:] = np.nan
+        out = stage(*args)
+        parts.append(jax.tree.map(lambda o: np.asarray(o)[:idx.shape[0]], out))
+    return jax.tree.map(lambda *p: np.concatenate(p), *parts)
+
+
 def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
-    """Continuation in the goal for the given lanes, padded to the batch size (no recompile)."""
-    b = x0.shape[0]
-    k = lanes.shape[0]
-    x0l, sl, gl = (_pad(a[lanes], b) for a in (x0, starts, goals))
-    dl = None if dur is None else jnp.asarray(_pad(np.asarray(dur)[lanes], b))
-    alpha0 = np.full(b, 0.5)
+    """Continuation in the goal for the given lanes.  Every stage runs only the lanes still
+    in it (a lane out of the continuation, singular at every nearer goal or failed at a
+    stage, is not shot again), in calls of ``_continuation_width`` lanes: one compilation
+    per batch size.  On a CPU, where pairs are shot in sequence and a padding lane (NaN
+    guess) ends at once, one call holds the whole batch; on a GPU every lane of a call
+    runs until its slowest stops, so calls of a quarter of the batch: the singular and
+    failed lanes are about a third of a planar2 batch."""
+    config = static.config
+    b, k = x0.shape[0], lanes.shape[0]
+    width = _continuation_width(config, b)
+    x0l, sl, gl = x0[lanes], starts[lanes], goals[lanes]
+    dl = None if dur is None else np.asarray(dur, dtype=np.float64)[lanes]
+
+    def prepare(xx, ss, gg, dd):
+        _, _, sing, z_try = _prepare(jnp.asarray(xx), jnp.asarray(ss), jnp.asarray(gg), static,
+                                     None if dd is None else jnp.asarray(dd))
+        return sing, z_try
+
+    robust = dataclasses.replace(static, config=dataclasses.replace(config, root=config.robust_root))
+
+    def shoot(xx, gg, zz, dd):
+        root = _shoot(jnp.asarray(xx), jnp.asarray(gg), jnp.asarray(zz), robust, None, None if dd is None else jnp.asarray(dd))
+        return root.z, root.residual, root.result, root.iterations
+
+    alpha0 = np.full(k, 0.5)
     z = None
-    regular = np.zeros(b, bool)
+    regular = np.zeros(k, bool)
     for _ in range(4):  # nearer goals until the straight line is regular
+        todo = np.flatnonzero(~regular)
         sub = sl + alpha0[:, None] * (gl - sl)
-        _, _, sing, z_try = _prepare(jnp.asarray(x0l), jnp.asarray(sl), jnp.asarray(sub), static, dl)
-        sing = np.asarray(sing)
-        z = np.asarray(z_try) if z is None else np.where((~regular)[:, None], np.asarray(z_try), z)
-        regular = regular | ~sing
+        sing, z_try = _in_padded_groups(prepare, width, todo, x0l, sl, sub, dl)
+        if z is None:
+            z = np.full((k, z_try.shape[1]), np.nan)
+        z[todo] = z_try
+        regular[todo] = ~sing
         if np.all(regular):
             break
         alpha0 = np.where(regular, alpha0, 0.5 * alpha0)
-    # The padding lanes start from NaN: their root finds end at once (result "nonfinite"),
-    # which matters when pairs are shot in sequence (shoot_group) rather than side by side.
-    z = np.array(z)
-    z[k:] = np.nan
-    total_it = np.zeros(b, np.int64)
+    total_it = np.zeros(k, np.int64)
+    residual = np.full(k, np.inf)
+    result = np.full(k, shooting.RESULTS.nonfinite)
     ok = regular.copy()
-    root = None
-    config = static.config
-    robust = dataclasses.replace(static, config=dataclasses.replace(config, root=config.robust_root))
     for stage in range(config.continuation_steps + 1):
+        todo = np.flatnonzero(ok)
+        if todo.size == 0:
+            break
         alpha = alpha0 + (1.0 - alpha0) * stage / config.continuation_steps
-        root = _shoot(jnp.asarray(x0l), jnp.asarray(sl + alpha[:, None] * (gl - sl)), jnp.asarray(z), robust, None, dl)
-        total_it += np.asarray(root.iterations)
-        good = np.asarray(root.result) == shooting.RESULTS.successful
-        ok = ok & good
-        z = np.where(good[:, None], np.asarray(root.z), z)
-    return (z[:k], np.asarray(root.residual)[:k], np.asarray(root.result)[:k], total_it[:k], ok[:k])
+        sub = sl + alpha[:, None] * (gl - sl)
+        # Padding lanes start from NaN: their root finds end at once.
+        z_new, residual[todo], result[todo], it = _in_padded_groups(shoot, width, todo, x0l, sub, z, dl, nan_padded=2)
+        total_it[todo] += it
+        good = result[todo] == shooting.RESULTS.successful
+        z[todo[good]] = z_new[good]
+        ok[todo[~good]] = False
+    return z, residual, result, total_it, ok

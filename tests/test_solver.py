@@ -168,3 +168,26 @@ def test_solve_rejects_bad_input_before_computing():
         fs.solve(SYSTEM, [0.5, 0.3, 0.0], [0.8, 0.6, 0.0], 4.0)
     with pytest.raises(ValueError, match="shorter than the two 1.25 s ramps"):
         fs.solve(SYSTEM, [0.5, 0.3], [0.8, 0.6], 2.0)
+
+
+def test_continuation_groups_pad_to_one_width_and_keep_lane_order():
+    """The robust mode's calls (``_in_padded_groups``): every call has the same width (one
+    compilation), padding lanes copy a real lane or hold NaN where asked, and the outputs
+    come back for the requested lanes in their order."""
+    widths, padded_nan = [], []
+
+    def stage(a, z):
+        widths.append(a.shape[0])
+        padded_nan.append(np.isnan(z[:, 0]))
+        return a[:, 0] * 10.0, z.sum(axis=1)
+
+    a = np.arange(20.0).reshape(10, 2)
+    z = np.ones((10, 3))
+    lanes = np.array([7, 1, 8, 3, 4])
+    out_a, out_z = fs._in_padded_groups(stage, 2, lanes, a, z, nan_padded=1)
+    assert widths == [2, 2, 2]
+    np.testing.assert_array_equal(out_a, a[lanes, 0] * 10.0)
+    np.testing.assert_array_equal(out_z, np.full(5, 3.0))
+    assert [list(m) for m in padded_nan] == [[False, False], [False, False], [False, True]]
+    with pytest.raises(ValueError, match="continuation_group must be an integer >= 1"):
+        fs.SingleShooting(continuation_group=0)
