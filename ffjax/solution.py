@@ -17,7 +17,9 @@ dynamically singular, or whose single shooting did not converge, is solved by co
 in the goal: first to a nearer goal on the same line (half way, then a quarter, until its
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
 warm-started from the previous solution, with the more cautious Nielsen damping
-(``robust_root``).  The path that converged is recorded.
+(``robust_root``).  A lane that fails a stage leaves the continuation (it is not shot
+again), and the lanes still in it are shot in calls of ``continuation_group`` lanes.  The
+path that converged is recorded.
 
 Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
 collocation from the straight line, its multipliers as costates, then multiple shooting on
