@@ -30,7 +30,8 @@ on the lemur4 paper case from the straight line: an inertia-free curvature test 
 step alone) converged in 6 iterations to a saddle of cost 0.3164 (three negative reduced
 eigenvalues, the lowest -0.40 relative); exact inertia control without restoration went to
 cost 0.1404 in 21 iterations, then its line search failed at a violation of 1.5.  The KKT
-matrix is factored densely (``lu_factor``) once an iteration: with the QR its size sets
+matrix is factored densely (``lu_factor``) once an iteration, its solve refined once
+(``kkt_step``): with the QR its size sets
 the cost (lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line
 104 iterations in 529 s on the 2-core CPU beside another job, after about 8 min of
 compilation; the paper-like minimum, cost 0.131795, the same point as CasADi + IPOPT's).
@@ -314,10 +315,19 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
         floor = options.curvature * scale
         delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
-        kkt = jnp.block([[hl + delta * jnp.eye(n_w, dtype=g.dtype), a.T],
-                         [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
+        w_reg = hl + delta * jnp.eye(n_w, dtype=g.dtype)
+        kkt = jnp.block([[w_reg, a.T], [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
         lu = lu_factor(kkt)
-        sol = lu_solve(lu, -jnp.concatenate([g, c]))
+        rhs = -jnp.concatenate([g, c])
+        sol = lu_solve(lu, rhs)
+        # One step of iterative refinement against the KKT matrix without the small
+        # (2, 2) block: that block alone makes the step solve A d = -c + 1e-14 scale lmb,
+        # a violation floor of about 1e-14 scale |lmb|.  On lemur4 study pair 0 (seed 0)
+        # Newton converged at iteration 128 to a violation of 2.2e-10, above the 1e-10
+        # tolerance, and the SQP then cycled between that point and the restoration's
+        # (violation 2.4e-12, stationarity 1.1e-4) until its cap of 200 iterations.
+        d, lmb = sol[:n_w], sol[n_w:]
+        sol = sol + lu_solve(lu, rhs - jnp.concatenate([w_reg @ d + a.T @ lmb, a @ d]))
         return sol[:n_w], sol[n_w:], lu, delta
 
     def in_filter(filt, theta, phi):
