@@ -324,8 +324,9 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         # (2, 2) block: that block alone makes the step solve A d = -c + 1e-14 scale lmb,
         # a violation floor of about 1e-14 scale |lmb|.  On lemur4 study pair 0 (seed 0)
         # Newton converged at iteration 128 to a violation of 2.2e-10, above the 1e-10
-        # tolerance, and the SQP then cycled between that point and the restoration's
-        # (violation 2.4e-12, stationarity 1.1e-4) until its cap of 200 iterations.
+        # tolerance, and the SQP then cycled between that point and one 4.8e-6 away
+        # (violation 2.4e-12, stationarity 1.1e-4, multipliers kept: the restoration's)
+        # until its cap of 200 iterations.
         d, lmb = sol[:n_w], sol[n_w:]
         sol = sol + lu_solve(lu, rhs - jnp.concatenate([w_reg @ d + a.T @ lmb, a @ d]))
         return sol[:n_w], sol[n_w:], lu, delta
