@@ -630,8 +630,9 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
     stage, is not shot again), in calls of ``_continuation_width`` lanes: one compilation
     per batch size.  On a CPU, where pairs are shot in sequence and a padding lane (NaN
     guess) ends at once, one call holds the whole batch; on a GPU every lane of a call
-    runs until its slowest stops, so calls of a quarter of the batch: the singular and
-    failed lanes are about a third of a planar2 batch."""
+    runs until its slowest stops, so calls of a quarter of the batch (the singular and
+    failed lanes are about a third of a planar2 batch; the straight line and guess then
+    compile once more, at that width)."""
     config = static.config
     b, k = x0.shape[0], lanes.shape[0]
     width = _continuation_width(config, b)
