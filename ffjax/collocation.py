@@ -307,8 +307,8 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         by up to 8x).  The KKT matrix then has the inertia of a minimum, ``(n, m, 0)``, and
         the step's tangential part is a descent direction: the iteration is repelled from
         saddle points.  (A test on the step alone, inertia-free, let the SQP converge to a
-        saddle on the lemur4 paper case, cost 0.3164.)  Also returns the LU factors for
-        the second-order correction."""
+        saddle on the lemur4 paper case, cost 0.3164.)  Also returns the solve, for the
+        second-order correction."""
         n_c = c.shape[0]
         scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
         z = _null_space(a)
@@ -318,18 +318,22 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         w_reg = hl + delta * jnp.eye(n_w, dtype=g.dtype)
         kkt = jnp.block([[w_reg, a.T], [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
         lu = lu_factor(kkt)
-        rhs = -jnp.concatenate([g, c])
-        sol = lu_solve(lu, rhs)
-        # One step of iterative refinement against the KKT matrix without the small
-        # (2, 2) block: that block alone makes the step solve A d = -c + 1e-14 scale lmb,
-        # a violation floor of about 1e-14 scale |lmb|.  On lemur4 study pair 0 (seed 0)
-        # Newton converged at iteration 128 to a violation of 2.2e-10, above the 1e-10
-        # tolerance, and the SQP then cycled between that point and one 4.8e-6 away
-        # (violation 2.4e-12, stationarity 1.1e-4, multipliers kept: the restoration's)
-        # until its cap of 200 iterations.
-        d, lmb = sol[:n_w], sol[n_w:]
-        sol = sol + lu_solve(lu, rhs - jnp.concatenate([w_reg @ d + a.T @ lmb, a @ d]))
-        return sol[:n_w], sol[n_w:], lu, delta
+
+        def solve(rhs):
+            """``kkt^-1 rhs`` with one step of iterative refinement against the KKT matrix
+            without the small (2, 2) block: that block alone makes a step solve
+            ``A d = -c + 1e-14 scale lmb``, a violation floor of about 1e-14 scale |lmb|.
+            On lemur4 study pair 0 (seed 0) Newton converged at iteration 128 to a violation
+            of 2.2e-10, above the 1e-10 tolerance, and the SQP then cycled between that
+            point and one 4.8e-6 away (violation 2.4e-12, stationarity 1.1e-4, multipliers
+            kept: the restoration's) until its cap of 200 iterations.  The LU is reused:
+            one matrix-vector product and one more pair of triangular solves."""
+            sol = lu_solve(lu, rhs)
+            d, lmb = sol[:n_w], sol[n_w:]
+            return sol + lu_solve(lu, rhs - jnp.concatenate([w_reg @ d + a.T @ lmb, a @ d]))
+
+        sol = solve(-jnp.concatenate([g, c]))
+        return sol[:n_w], sol[n_w:], solve, delta
 
     def in_filter(filt, theta, phi):
         return jnp.any((theta >= filt[0]) & (phi >= filt[1]))
@@ -350,7 +354,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         a single loop, so the program holds the cost and constraints once."""
         cost, g, c, a, hl = m
         theta_max, theta_min = bounds
-        d, lmb_new, lu, delta = kkt_step(g, c, a, hl)
+        d, lmb_new, kkt_solve, delta = kkt_step(g, c, a, hl)
         theta = jnp.sum(jnp.abs(c))
         slope = g @ d
 
@@ -386,7 +390,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             restored = jnp.isfinite(th_t) & (th_t <= (1 - 1e-4 * alpha) * theta)
             ok, aug = jnp.where(phase == restore, restored, ok), jnp.where(phase == restore, restored, aug)
             to_search = (phase == full) & ~ok
-            w_soc = jax.lax.cond(to_search & (th_t >= theta), lambda: point + lu_solve(lu, jnp.concatenate(
+            w_soc = jax.lax.cond(to_search & (th_t >= theta), lambda: point + kkt_solve(jnp.concatenate(
                 [jnp.zeros(n_w, w.dtype), -c_t]))[:n_w], lambda: w_soc)
             to_restore = (phase == search) & ~ok & (i >= options.max_backtracks)
             d_r = jax.lax.cond(to_restore, lambda: -a.T @ cho_solve(cho_factor(a @ a.T), c), lambda: d_r)
