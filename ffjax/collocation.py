@@ -326,8 +326,9 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             On lemur4 study pair 0 (seed 0) Newton converged at iteration 128 to a violation
             of 2.2e-10, above the 1e-10 tolerance, and the SQP then cycled between that
             point and one 4.8e-6 away (violation 2.4e-12, stationarity 1.1e-4, multipliers
-            kept: the restoration's) until its cap of 200 iterations.  The LU is reused:
-            one matrix-vector product and one more pair of triangular solves."""
+            kept: the restoration's) until its cap of 200 iterations; with the refinement
+            it ends successful there (violation 8.4e-12).  The LU is reused: one
+            matrix-vector product and one more pair of triangular solves."""
             sol = lu_solve(lu, rhs)
             d, lmb = sol[:n_w], sol[n_w:]
             return sol + lu_solve(lu, rhs - jnp.concatenate([w_reg @ d + a.T @ lmb, a @ d]))
