@@ -42,7 +42,8 @@ import jax.numpy as jnp
 
 from ffjax import ocp
 from ffjax.integrate import rk4
-from ffjax.shooting import LevenbergMarquardt, RootResult, levenberg_marquardt, terminal_residual, value_and_jacobian
+from ffjax.shooting import (LevenbergMarquardt, RootResult, check_difference_mode, difference_jacobian, jacobian_mode,
+                            levenberg_marquardt, terminal_residual, value_and_jacobian)
 
 Array = jax.Array
 
@@ -108,19 +109,14 @@ def _segment_flow(problem: ocp.Problem, segments: int, steps: int, fractions: Ar
     return (lambda y, k: rk4(rhs, y, tn[k], tn[k + 1], steps // segments)), jnp.arange(segments)
 
 
-def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int, difference: bool,
+def _flows_and_sensitivities(problem: ocp.Problem, y_nodes: Array, segments: int, steps: int, difference: bool | str,
                              fractions: Array | None = None):
     """``phi_k(y_k)`` (K, 2 n_x) and ``d phi_k / d y_k`` (K, 2 n_x, 2 n_x)."""
+    central = check_difference_mode(difference)
     flow, ks = _segment_flow(problem, segments, steps, fractions)
     if not difference:
         return jax.vmap(lambda y, k: value_and_jacobian(lambda yy: flow(yy, k), y))(y_nodes, ks)
-    ny = y_nodes.shape[1]
-    eps = 1e-7 * jnp.maximum(1.0, jnp.abs(y_nodes))  # (K, ny)
-    dirs = jnp.concatenate([jnp.zeros((segments, 1, ny), y_nodes.dtype), jax.vmap(jnp.diag)(eps)], axis=1)
-    ys = jax.vmap(lambda y, d, k: jax.vmap(lambda dd: flow(y + dd, k))(d))(y_nodes, dirs, ks)
-    phi = ys[:, 0]
-    sens = jnp.swapaxes(ys[:, 1:] - phi[:, None], 1, 2) / eps[:, None, :]
-    return phi, sens
+    return jax.vmap(lambda y, k: difference_jacobian(lambda yy: flow(yy, k), y, central))(y_nodes, ks)
 
 
 def multiple_shooting_residual(problem: ocp.Problem, z: Array, segments: int, steps: int,
@@ -132,9 +128,11 @@ def multiple_shooting_residual(problem: ocp.Problem, z: Array, segments: int, st
     return jnp.concatenate([(phi[:-1] - y_nodes[1:]).ravel(), terminal_residual(problem, phi[-1], nu)])
 
 
-def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: int, difference: bool = True,
+def residual_and_jacobian(problem: ocp.Problem, z: Array, segments: int, steps: int, difference: bool | str = True,
                           fractions: Array | None = None):
-    """``R(Z)`` and its dense Jacobian assembled from the segment sensitivities."""
+    """``R(Z)`` and its dense Jacobian assembled from the segment sensitivities
+    (``difference``: False forward-mode autodiff, True forward or ``"central"`` central
+    differences, :func:`ffjax.shooting.difference_jacobian`)."""
     nx = problem.n_state
     ny = 2 * nx
     y_nodes, nu = unknowns_to_nodes(problem, z, segments)
@@ -165,7 +163,7 @@ def solve_multiple_shooting(problem: ocp.Problem, z0: Array, segments: int, step
     transversality conditions."""
     _check_segments(steps, segments)
     return levenberg_marquardt(lambda z: multiple_shooting_residual(problem, z, segments, steps, fractions), z0, solver,
-                               lambda z: residual_and_jacobian(problem, z, segments, steps, solver.difference_jacobian,
+                               lambda z: residual_and_jacobian(problem, z, segments, steps, jacobian_mode(solver),
                                                                fractions))
 
 

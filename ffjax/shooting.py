@@ -65,20 +65,18 @@ def terminal_residual(problem: ocp.Problem, y_f: Array, nu: Array) -> Array:
     return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
 
 
-def flow_and_sensitivity(problem: ocp.Problem, lam0: Array, steps: int, difference: bool) -> tuple[Array, Array]:
-    """``y(tf)`` and ``d y(tf) / d lam0``: forward-mode autodiff (exact), or forward
-    differences with relative steps ``1e-7 max(1, |lam0_i|)`` computed as one vmapped
-    integration of ``2 n_q + 1`` lanes."""
+def flow_and_sensitivity(problem: ocp.Problem, lam0: Array, steps: int, difference: bool | str) -> tuple[Array, Array]:
+    """``y(tf)`` and ``d y(tf) / d lam0``: forward-mode autodiff (exact, ``difference``
+    False), or forward (True) or central (``"central"``) differences computed as one
+    vmapped integration of ``2 n_q + 1`` (``4 n_q + 1``) lanes (:func:`difference_jacobian`)."""
+    central = check_difference_mode(difference)
     flow = lambda l0: integrate_extremal(problem, l0, steps)  # noqa: E731
     if not difference:
         return value_and_jacobian(flow, lam0)
-    eps = 1e-7 * jnp.maximum(1.0, jnp.abs(lam0))
-    dirs = jnp.concatenate([jnp.zeros((1, lam0.shape[0]), lam0.dtype), jnp.diag(eps)])
-    ys = jax.vmap(lambda d: flow(lam0 + d))(dirs)
-    return ys[0], (ys[1:] - ys[0]).T / eps[None, :]
+    return difference_jacobian(flow, lam0, central)
 
 
-def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference: bool = False) -> tuple[Array, Array]:
+def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference: bool | str = False) -> tuple[Array, Array]:
     """The shooting residual and its dense Jacobian.
 
     Only ``lam0`` is propagated through the integration (2 n_q directions, vectorized);
@@ -109,6 +107,44 @@ def value_and_jacobian(fun, z: Array) -> tuple[Array, Array]:
     return r, jac
 
 
+# Relative steps of the difference Jacobians (times ``max(1, |z_i|)``).  Forward: the
+# planar2 default.  Central: its truncation error is second order, ``O(h^2)`` against
+# ``O(h)``; on the lemur4 paper case's multiple shooting (40 graded segments, 400 steps,
+# nodes perturbed by 1e-7 relative) the relative error of the whole Jacobian against
+# forward mode was 1.3e-5 forward, 1.8e-6 central at 1e-5 and 1.8e-8 central at 1e-6
+# (truncation-bound: the flow's third derivatives are large in the theta1/theta3 swing),
+# and one Newton step from max |r| 3.7e-4 reached 1.1e-7 forward, 2.1e-9 central (1e-6)
+# and 2.1e-9 exact.
+FORWARD_STEP = 1e-7
+CENTRAL_STEP = 1e-6
+
+
+def difference_jacobian(fun, z: Array, central: bool = False) -> tuple[Array, Array]:
+    """``fun(z)`` and its dense Jacobian by forward (``n + 1`` evaluations) or central
+    (``2 n + 1``) differences, all evaluations as one ``vmap`` (relative steps
+    ``FORWARD_STEP`` or ``CENTRAL_STEP``)."""
+    n = z.shape[0]
+    eps = (CENTRAL_STEP if central else FORWARD_STEP) * jnp.maximum(1.0, jnp.abs(z))
+    dirs = [jnp.zeros((1, n), z.dtype), jnp.diag(eps)] + ([jnp.diag(-eps)] if central else [])
+    ys = jax.vmap(lambda d: fun(z + d))(jnp.concatenate(dirs))
+    if central:
+        return ys[0], (ys[1 : n + 1] - ys[n + 1 :]).T / (2.0 * eps[None, :])
+    return ys[0], (ys[1:] - ys[0]).T / eps[None, :]
+
+
+def jacobian_mode(solver: "LevenbergMarquardt"):
+    """The ``difference`` argument of the residual-and-Jacobian functions for ``solver``:
+    False (forward-mode autodiff), True (forward differences) or ``"central"``."""
+    return ("central" if solver.central_differences else True) if solver.difference_jacobian else False
+
+
+def check_difference_mode(difference) -> bool:
+    if difference not in (False, True, "central"):
+        raise ValueError(f"difference must be False (forward-mode autodiff), True (forward differences) or "
+                         f"'central', got {difference!r}")
+    return difference == "central"
+
+
 @dataclasses.dataclass(frozen=True)
 class LevenbergMarquardt:
     """Dense Levenberg-Marquardt with Marquardt scaling.
@@ -137,6 +173,9 @@ class LevenbergMarquardt:
     initial_damping: float = 1e-10
     difference_jacobian: bool = True
     line_search: bool = True
+    # With ``difference_jacobian``: central instead of forward differences (twice the
+    # integrations, a Jacobian accurate to second order: the multiple shooting of lemur4).
+    central_differences: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,4 +310,4 @@ def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=Levenberg
     fun = lambda z: shooting_residual(problem, z, steps)  # noqa: E731
     if isinstance(solver, NewtonKrylov):
         return newton_krylov(fun, z0, solver)
-    return levenberg_marquardt(fun, z0, solver, lambda z: residual_and_jacobian(problem, z, steps, solver.difference_jacobian))
+    return levenberg_marquardt(fun, z0, solver, lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver)))

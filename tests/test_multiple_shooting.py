@@ -45,9 +45,15 @@ def test_jacobian_matches_forward_mode(extremal):
     _, j_fd = jax.jit(lambda zz: ms.residual_and_jacobian(p, zz, SEGMENTS, STEPS, True))(zn)
     j_ad = jax.jit(jax.jacfwd(lambda zz: ms.multiple_shooting_residual(p, zz, SEGMENTS, STEPS)))(zn)
     _, j_ex = jax.jit(lambda zz: ms.residual_and_jacobian(p, zz, SEGMENTS, STEPS, False))(zn)
+    _, j_cd = jax.jit(lambda zz: ms.residual_and_jacobian(p, zz, SEGMENTS, STEPS, "central"))(zn)
     scale = float(jnp.max(jnp.abs(j_ad)))
-    assert float(jnp.max(jnp.abs(j_fd - j_ad))) <= 1e-5 * scale
+    err_fd, err_cd = float(jnp.max(jnp.abs(j_fd - j_ad))), float(jnp.max(jnp.abs(j_cd - j_ad)))
+    assert err_fd <= 1e-5 * scale
     assert float(jnp.max(jnp.abs(j_ex - j_ad))) <= 1e-12 * scale
+    # Central differences: second order, far below the forward ones' first-order error.
+    assert err_cd <= 1e-8 * scale and err_cd <= 1e-2 * err_fd
+    with pytest.raises(ValueError, match="central"):
+        ms.residual_and_jacobian(p, zn, SEGMENTS, STEPS, "backward")
 
 
 def test_converges_to_the_single_shooting_extremal(extremal):
