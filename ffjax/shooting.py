@@ -176,6 +176,13 @@ class LevenbergMarquardt:
     # With ``difference_jacobian``: central instead of forward differences (twice the
     # integrations, a Jacobian accurate to second order: the multiple shooting of lemur4).
     central_differences: bool = False
+    # The Jacobian only at accepted points (``lax.cond``): a rejected trial then costs one
+    # residual instead of a residual and Jacobian, with the same iterates (to rounding).  For
+    # unbatched solves with expensive Jacobians (lemur4's multiple shooting: a residual
+    # 0.6 s, its forward-difference Jacobian 25 s, central 40 s, forward mode 100 s on the
+    # 2-core CPU); under ``vmap`` the cond runs both branches, and the compiled loop holds
+    # the integration twice.
+    lazy_jacobian: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,7 +228,9 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
 
     Every iteration evaluates the residual *and* Jacobian at the trial point in one pass
     (the Jacobian is then ready if the step is accepted), so the compiled loop holds a
-    single copy of the integration: half the compile time of a separate trial residual."""
+    single copy of the integration: half the compile time of a separate trial residual.
+    With ``solver.lazy_jacobian`` the trial gets its residual alone and the Jacobian
+    follows only where it is accepted.  ``it`` counts trials either way."""
     fun_and_jac = (lambda z: value_and_jacobian(fun, z)) if fun_and_jac is None else fun_and_jac
     n = z0.shape[0]
     dtype = z0.dtype
@@ -237,14 +246,18 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
         return ~s["done"] & (s["it"] < solver.max_iterations) & ~s["stalled"]
 
     def body(s):
-        r_t, j_t = fun_and_jac(s["z"] + s["alpha"] * s["step"])
+        z_t = s["z"] + s["alpha"] * s["step"]
+        r_t, j_t = (fun(z_t), None) if solver.lazy_jacobian else fun_and_jac(z_t)
         f, f_t = s["r"] @ s["r"], r_t @ r_t
         first = s["it"] == 0
         sufficient = (1.0 - 1e-4 * s["alpha"]) if solver.line_search else 1.0
         accept = first | (jnp.isfinite(f_t) & (f_t < sufficient * f))
-        z = jnp.where(accept, s["z"] + s["alpha"] * s["step"], s["z"])
+        z = jnp.where(accept, z_t, s["z"])
         r = jnp.where(accept, r_t, s["r"])
-        j = jnp.where(accept, j_t, s["j"])
+        if solver.lazy_jacobian:
+            j = jax.lax.cond(accept, lambda: fun_and_jac(z_t)[1], lambda: s["j"])
+        else:
+            j = jnp.where(accept, j_t, s["j"])
         res = jnp.max(jnp.abs(r))
         done = (res <= solver.tol) | ~jnp.all(jnp.isfinite(r))
         if solver.line_search:

@@ -1,5 +1,7 @@
 """Multiple shooting solves the same discrete boundary value problem as single shooting."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,6 +75,25 @@ def test_converges_to_the_single_shooting_extremal(extremal):
     # discretization error of 3.4e-8 (relative, README step refinement).
     assert abs(float(cost) - float(sol.cost_optimal)) <= 1e-8 * float(sol.cost_optimal)
     assert float(pos) <= 1e-6 and float(vel) <= 1e-6
+
+
+def test_lazy_jacobian_takes_the_same_steps(extremal):
+    """A Jacobian only at accepted points (``lazy_jacobian``) changes the cost of a rejected
+    trial, not the iterates: Nielsen's damping from nodes perturbed by 30 % (rejected trials
+    raise the damping) and near-Newton backtracking from 5 %, central differences, eager
+    and lazy."""
+    p, _, _, zn = extremal
+    rng = np.random.default_rng(1)
+    noise = rng.normal(size=zn.shape)
+    LM = shooting.LevenbergMarquardt
+    for eager, size in ((LM(initial_damping=1e-6, line_search=False, central_differences=True), 0.3),
+                        (LM(initial_damping=1e-10, line_search=True, central_differences=True), 0.05)):
+        z0 = zn * (1.0 + size * noise)
+        roots = [jax.jit(lambda zz, s=s: ms.solve_multiple_shooting(p, zz, SEGMENTS, STEPS, s))(z0)
+                 for s in (eager, dataclasses.replace(eager, lazy_jacobian=True))]
+        assert all(int(r.result) == shooting.RESULTS.successful for r in roots)
+        assert int(roots[0].iterations) == int(roots[1].iterations) >= 3
+        np.testing.assert_allclose(roots[1].z, roots[0].z, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(roots[0].z))))
 
 
 def test_bad_segments_are_refused(extremal):
