@@ -23,15 +23,19 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
-3. multiple shooting with forward-difference Jacobians and near-Newton steps
-   (``multiple_root``: damping 1e-10 relative to diag(J^T J), backtracking), then, where
-   it has not converged, with the exact forward-mode Jacobian and Nielsen's damping
-   (``exact_root``) from its last iterate.  The collocation's point is close to the
-   extremal, so Newton converges fast; Nielsen's damping from 1e-6 swamps the weak
-   directions of the ill-conditioned multiple-shooting Jacobian: on the lemur4 paper
-   case (0.131795 point, 40 graded segments, 400 steps) near-Newton converged in 8
-   iterations (residual 1.5e-10); with Nielsen's damping the same stage had not finished
-   after 35 min, and from CasADi's point it had taken 381 iterations.
+3. multiple shooting with central-difference Jacobians and near-Newton steps
+   (``multiple_root``: damping 1e-10 relative to diag(J^T J), backtracking; the Jacobian
+   only at accepted points), then, where it has not converged, with the exact forward-mode
+   Jacobian and Nielsen's damping (``exact_root``) from its last iterate.  Near the
+   extremal Newton converges fast; Nielsen's damping from 1e-6 swamps the weak directions
+   of the ill-conditioned multiple-shooting Jacobian (cond 1e9 on lemur4): on the lemur4
+   paper case (0.131795 point, 40 graded segments, 400 steps) near-Newton with forward
+   differences converged in 8 iterations (residual 1.5e-10); with Nielsen's damping the
+   same stage had not finished after 35 min, and from CasADi's point it had taken 381
+   iterations.  Central differences (since 2026-12-18): on lemur4 study pair 0 (seed 0),
+   whose collocation point starts multiple shooting at max |r| 12.6 (continuity defects
+   up to 13 in the theta1/theta3 swing), 39 trials of forward differences reached 0.92
+   (926 s on the 2-core CPU), of central differences 1.3e-3 (1427 s).
 
 Pairs run one after another (each is a dense KKT system of a few thousand unknowns and a
 multiple-shooting system of about 1,600), every stage compiled once per system and options.
@@ -67,10 +71,11 @@ class CollocationStage:
 
     collocation: co.Collocation = co.Collocation()
     segments: int = 40
+    # Trials, not Jacobians: with ``lazy_jacobian`` a rejected trial costs one residual.
     multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
-        initial_damping=1e-10, line_search=True, max_iterations=40)
+        initial_damping=1e-10, line_search=True, max_iterations=100, central_differences=True, lazy_jacobian=True)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
-        initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False)
+        initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False, lazy_jacobian=True)
     # Restarts of the SQP from a saddle, ``w + s d`` with ``d`` its unit negative-curvature
     # direction: ``s = escape_step`` then ``-escape_step``, then doubled, until a restart
     # ends at a lower cost; a relative curvature below ``-saddle_tol`` is a saddle.
