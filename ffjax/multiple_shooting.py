@@ -16,8 +16,9 @@ where ``phi_k`` is the RK4 flow of eq 31 over segment ``k`` (``steps / K`` steps
 discretization is the single-shooting one and a solution of either is one of the other).
 The square system has ``(K - 1) 2 n_x + n_x + n_psi`` unknowns.  Its Jacobian is block
 bidiagonal: the ``K`` segment sensitivities ``d phi_k / d y_k`` come from one vmapped
-integration of ``K (2 n_x + 1)`` short lanes (forward differences, as single shooting, or
-forward-mode autodiff) and are assembled densely (a few hundred unknowns), and the root
+integration of ``K (2 n_x + 1)`` short lanes (forward differences, as single shooting),
+``K (4 n_x + 1)`` (central differences) or forward-mode autodiff, and are assembled
+densely (a few hundred to 1,600 unknowns), and the root
 finder is the same Levenberg-Marquardt as single shooting
 (:func:`ffjax.shooting.levenberg_marquardt`).  The boundary and transversality
 conditions are those of ``ocp`` (autodiff), unchanged.
@@ -33,6 +34,9 @@ shooting from a 5.7e-6 stall (uniform, 200 steps) to 2.3e-8 (40 graded segments,
 steps) with the forward-difference Jacobian, whose truncation error along the strongly
 curved directions sets that floor; the exact forward-mode Jacobian
 (``LevenbergMarquardt(difference_jacobian=False)``) then converged it (7.8e-10; README).
+Central differences (``central_differences``) remove that floor at twice the lanes: on the
+same problem their Jacobian's relative error was 1.8e-8 against 1.3e-5 forward
+(:data:`ffjax.shooting.CENTRAL_STEP`), and their Newton step did what the exact one did.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ system (eq 31) from ``[x0, lam(t0)]`` with fixed-step RK4 and returns
 Root finders (fields of small solver objects, one ``solve_shooting`` entry point):
 
 * :class:`LevenbergMarquardt` (default): dense Jacobian (forward differences of the flow
-  by default, or forward-mode autodiff), all directions vectorized, Marquardt-scaled damping.  With tens of unknowns this measured far faster
+  by default, central differences, or forward-mode autodiff), all directions vectorized, Marquardt-scaled damping.  With tens of unknowns this measured far faster
   than matrix-free Krylov steps and converges from poorer guesses than plain Newton.
 * :class:`NewtonKrylov`: matrix-free Newton with ``jax.linearize`` Jacobian-vector
   products, GMRES linear solves and a backtracking line search; the path for large unknown
