@@ -139,6 +139,7 @@ def jacobian_mode(solver: "LevenbergMarquardt"):
 
 
 def check_difference_mode(difference) -> bool:
+    """Validate a ``difference`` argument; True for central differences."""
     if difference not in (False, True, "central"):
         raise ValueError(f"difference must be False (forward-mode autodiff), True (forward differences) or "
                          f"'central', got {difference!r}")
@@ -178,10 +179,11 @@ class LevenbergMarquardt:
     central_differences: bool = False
     # The Jacobian only at accepted points (``lax.cond``): a rejected trial then costs one
     # residual instead of a residual and Jacobian, with the same iterates (to rounding).  For
-    # unbatched solves with expensive Jacobians (lemur4's multiple shooting: a residual
-    # 0.6 s, its forward-difference Jacobian 25 s, central 40 s, forward mode 100 s on the
-    # 2-core CPU); under ``vmap`` the cond runs both branches, and the compiled loop holds
-    # the integration twice.
+    # unbatched solves with expensive Jacobians (lemur4's multiple shooting, 1,586
+    # unknowns: a residual is one of the 1,587 integration lanes of a forward-difference
+    # Jacobian, 25 s on the 2-core CPU; central 40 s, forward mode 100 s; study pair 0: 99
+    # lazy central trials in 1258 s, 39 eager ones in 1427 s); under ``vmap`` the cond runs
+    # both branches, and the compiled loop holds the integration twice.
     lazy_jacobian: bool = False
 
 
