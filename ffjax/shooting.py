@@ -180,8 +180,9 @@ class LevenbergMarquardt:
     # The Jacobian only at accepted points (``lax.cond``): a rejected trial then costs one
     # residual instead of a residual and Jacobian, with the same iterates (to rounding).  For
     # unbatched solves with expensive Jacobians (lemur4's multiple shooting, 1,586
-    # unknowns: a residual is one of the 1,587 integration lanes of a forward-difference
-    # Jacobian, 25 s on the 2-core CPU; central 40 s, forward mode 100 s; study pair 0: 99
+    # unknowns, 40 segments: a residual is 40 of the 1,640 segment integrations of a
+    # forward-difference Jacobian, 25 s on the 2-core CPU; central 40 s, forward mode
+    # 100 s; an accepted trial's residual is computed again with its Jacobian; pair 0: 99
     # lazy central trials in 1258 s, 39 eager ones in 1427 s); under ``vmap`` the cond runs
     # both branches, and the compiled loop holds the integration twice.
     lazy_jacobian: bool = False
