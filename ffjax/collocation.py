@@ -49,6 +49,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 
 from ffjax import ocp
@@ -259,20 +260,70 @@ def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, interv
     minima (the lemur4 paper case from the straight line: README, Known limits)."""
     nx = problem.n_state
     _, _, _, a, hl = _derivatives(problem, w, mu, nu, intervals)
-    return _reduced_eigh(a[:, nx:], hl[nx:, nx:])
+    return _reduced_eigh(a[:, nx:], hl[nx:, nx:], problem.system.n_joints, intervals)
 
 
-def _reduced_eigh(a: Array, hl: Array) -> tuple[Array, Array]:
-    z = _null_space(a)
+def _reduced_eigh(a: Array, hl: Array, nu: int, intervals: int) -> tuple[Array, Array]:
+    z = _null_space(a, nu, intervals)
     eig, vec = jnp.linalg.eigh(z.T @ hl @ z)
     return eig, z @ vec
 
 
-def _null_space(a: Array) -> Array:
+def _column_split(nx: int, nu: int, intervals: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions in the unknowns ``w`` of the node states ``x_1..x_N`` and of the torques."""
+    block = nx + 2 * nu
+    states = (np.arange(1, intervals + 1)[:, None] * block + np.arange(nx)[None, :]).ravel() - nx
+    return states, np.setdiff1d(np.arange(intervals * block + nu), states)
+
+
+def _null_space_qr(a: Array) -> Array:
     """Orthonormal basis (columns) of the null space of ``a`` (m, n), m < n, full row rank:
     the last ``n - m`` columns of the complete QR factor of ``a^T``."""
     q, _ = jnp.linalg.qr(a.T, mode="complete")
     return q[:, a.shape[0]:]
+
+
+def _null_space(a: Array, nu: int, intervals: int) -> Array:
+    """Orthonormal basis (columns) of the null space of the constraint Jacobian ``a`` (over
+    ``w``, ``nu`` torques, ``intervals``): :func:`_null_space_by_elimination`, or the
+    complete QR where that is not finite or not accurate (a singular ``A_x``, an
+    ill-conditioned ``Z0``)."""
+    z, ok = _null_space_by_elimination(a, nu, intervals)
+    return jax.lax.cond(ok, lambda: z, lambda: _null_space_qr(a))
+
+
+def _null_space_by_elimination(a: Array, nu: int, intervals: int) -> tuple[Array, Array]:
+    """The null space of ``a`` without its complete QR (n x n, n the unknowns), and whether
+    the basis passed its checks (``|a Z| <= 1e-9 max |a|``, ``|Z^T Z - I| <= 1e-10``).
+
+    The defect rows are square and invertible in the node states: their linearization gives
+    the states' response ``S = -A_x^-1 A_u`` to the torques, so ``Z0 = [S; I]`` (rows in
+    ``w``'s order) spans the null space of the defects; psi's rows cut it by the null space
+    of ``A_psi Z0`` (n_psi x n_torques, a small complete QR), and two Cholesky-QR passes make
+    the basis orthonormal.  It spans the same space as the QR basis, so the reduced Hessian
+    has the same eigenvalues (to rounding) and eigenvectors.  Why: LAPACK's QR (and eigh)
+    lose most of their speed when the CPU is shared, its LU does not.  lemur4 study pair
+    0's SQP point (100 intervals, 2,804 unknowns, 2-core CPU, 2026-12-18): complete QR
+    0.97 s against 0.86 s by elimination on an idle CPU, 29.0 s against 2.4 s beside a
+    two-thread job; reduced eigenvalues equal to 4.6e-14 relative."""
+    n_c, n_w = a.shape
+    nx = (n_w - nu) // intervals - 2 * nu
+    n_def = intervals * nx
+    states, torques = _column_split(nx, nu, intervals)
+    defects = a[:n_def]
+    sens = -jnp.linalg.solve(defects[:, states], defects[:, torques])
+    eye = jnp.eye(torques.size, dtype=a.dtype)
+    z = jnp.zeros((n_w, torques.size), a.dtype).at[states].set(sens).at[torques].set(eye)
+    p = a[n_def:] @ z
+    q, _ = jnp.linalg.qr(p.T, mode="complete")
+    z = z @ q[:, p.shape[0]:]
+    for _ in range(2):  # CholeskyQR2: Z L^-T with Z^T Z = L L^T, twice
+        low = jnp.linalg.cholesky(z.T @ z)
+        z = jax.scipy.linalg.solve_triangular(low, z.T, lower=True).T
+    scale = jnp.maximum(jnp.max(jnp.abs(a)), 1e-300)
+    ok = (jnp.all(jnp.isfinite(z)) & (jnp.max(jnp.abs(a @ z)) <= 1e-9 * scale)
+          & (jnp.max(jnp.abs(z.T @ z - jnp.eye(z.shape[1], dtype=a.dtype))) <= 1e-10))
+    return z, ok
 
 
 def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array]:
@@ -311,7 +362,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         second-order correction."""
         n_c = c.shape[0]
         scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-        z = _null_space(a)
+        z = _null_space(a, problem.system.n_joints, n_int)
         smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
         floor = options.curvature * scale
         delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
@@ -467,7 +518,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
     # At the last measured point (the loop stops without moving): lam(t0) = d(J + mu^T c)/d x_0
     # from the x_0 columns, and the reduced Hessian.
     lam0 = g_ext[:nx] + a_ext[:, :nx].T @ lmb
-    eig, vec = _reduced_eigh(a_ext[:, nx:], hl)
+    eig, vec = _reduced_eigh(a_ext[:, nx:], hl, problem.system.n_joints, n_int)
     return CollocationResult(w=w, mu=mu, nu=nu, lam0=lam0, cost=cost, max_violation=viol, stationarity=stat,
                              iterations=it, result=result, curvature=eig[0] / jnp.maximum(jnp.max(jnp.abs(eig)), 1e-300),
                              curvature_direction=vec[:, 0])
