@@ -19,7 +19,7 @@ gradient, ``HESSIAN_STEP``; :func:`_derivatives`, called once an iteration).
 
 Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian,
 with exact inertia control: the smallest eigenvalue of the reduced Hessian (on the null
-space of the constraint Jacobian, from a complete QR) decides the multiple of the identity
+space of the constraint Jacobian, by eliminating the node states: :func:`_null_space`) decides the multiple of the identity
 added to ``W``, so every step's tangential part is a descent direction and the iteration
 is repelled from saddle points; steps are globalized by IPOPT's filter line search
 (equality constraints), with a second-order correction at the full step (against the
@@ -253,7 +253,7 @@ def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, interv
     """Second-order conditions: eigenvalues (ascending) and unit eigenvectors (columns, in
     the space of the unknowns ``w``) of ``Z^T W Z``, the Hessian ``W`` of the Lagrangian
     ``J + mu^T defects + nu^T psi`` on the null space ``Z`` of the constraint Jacobian
-    (orthonormal, from a complete QR of ``A^T``; ``A`` has full row rank at a regular point).
+    (orthonormal, :func:`_null_space`; ``A`` has full row rank at a regular point).
     At a KKT point, all eigenvalues positive: a strict local minimum; a negative one: a
     saddle, not a minimum, and its eigenvector is a direction along the constraints in
     which the cost decreases.  A Newton-type SQP converges to saddles as readily as to
@@ -351,7 +351,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
     def kkt_step(g, c, a, hl):
         """Newton step ``d`` and new multipliers, with ``W = hl + delta I`` and ``delta`` the
         inertia correction computed exactly: with ``Z`` an orthonormal basis of the null
-        space of ``A`` (complete QR of ``A^T``), ``Z^T W Z = Z^T hl Z + delta I``, so
+        space of ``A`` (:func:`_null_space`), ``Z^T W Z = Z^T hl Z + delta I``, so
         ``delta = 0`` when the smallest eigenvalue ``e`` of ``Z^T hl Z`` is at least
         ``kappa * scale``, else ``2 (kappa * scale - e)`` (the reduced Hessian then has its
         negative curvature reflected, as IPOPT's growing ``delta`` overshoots the needed one
