@@ -301,11 +301,12 @@ def _null_space_by_elimination(a: Array, nu: int, intervals: int) -> tuple[Array
     ``w``'s order) spans the null space of the defects; psi's rows cut it by the null space
     of ``A_psi Z0`` (n_psi x n_torques, a small complete QR), and two Cholesky-QR passes make
     the basis orthonormal.  It spans the same space as the QR basis, so the reduced Hessian
-    has the same eigenvalues (to rounding) and eigenvectors.  Why: LAPACK's QR (and eigh)
-    lose most of their speed when the CPU is shared, its LU does not.  lemur4 study pair
-    0's SQP point (100 intervals, 2,804 unknowns, 2-core CPU, 2026-12-18): complete QR
-    0.97 s against 0.86 s by elimination on an idle CPU, 29.0 s against 2.4 s beside a
-    two-thread job; reduced eigenvalues equal to 4.6e-14 relative."""
+    has the same eigenvalues (to rounding) and eigenvectors.  Measured at lemur4 study pair
+    0's SQP point (100 intervals, 2,804 unknowns, 2-core CPU, 2026-12-18), complete QR
+    against elimination: 0.97 s / 0.86 s on an idle CPU; beside other jobs 3.15 s / 2.18 s
+    with one OpenBLAS thread (the CLI's setting, :func:`ffjax.cli.serial_lapack`) and
+    29.0 s / 2.4 s with two (LAPACK's QR loses most of its speed to busy-waiting threads on
+    a shared CPU, its LU far less); reduced eigenvalues equal to 5e-14 relative."""
     n_c, n_w = a.shape
     nx = (n_w - nu) // intervals - 2 * nu
     n_def = intervals * nx
