@@ -19,10 +19,10 @@ gradient, ``HESSIAN_STEP``; :func:`_derivatives`, called once an iteration).
 
 Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian,
 with exact inertia control: the smallest eigenvalue of the reduced Hessian (on the null
-space of the constraint Jacobian, by eliminating the node states: :func:`_null_space`) decides the multiple of the identity
-added to ``W``, so every step's tangential part is a descent direction and the iteration
-is repelled from saddle points; steps are globalized by IPOPT's filter line search
-(equality constraints), with a second-order correction at the full step (against the
+space of the constraint Jacobian, by eliminating the node states: :func:`_null_space`)
+decides the multiple of the identity added to ``W``, so every step's tangential part is
+a descent direction and the iteration is repelled from saddle points; steps are
+globalized by IPOPT's filter line search (equality constraints), with a second-order correction at the full step (against the
 Maratos effect) and a feasibility restoration (minimum-norm Gauss-Newton steps on the
 constraints) where the search fails.  The result carries the second-order conditions at
 its point (``CollocationResult.curvature``: positive at a strict local minimum).  History
@@ -287,7 +287,8 @@ def _null_space(a: Array, nu: int, intervals: int) -> Array:
     """Orthonormal basis (columns) of the null space of the constraint Jacobian ``a`` (over
     ``w``, ``nu`` torques, ``intervals``): :func:`_null_space_by_elimination`, or the
     complete QR where that is not finite or not accurate (a singular ``A_x``, an
-    ill-conditioned ``Z0``)."""
+    ill-conditioned ``Z0``).  Under ``vmap`` the ``cond`` runs both (the collocation stage
+    solves its pairs one after another)."""
     z, ok = _null_space_by_elimination(a, nu, intervals)
     return jax.lax.cond(ok, lambda: z, lambda: _null_space_qr(a))
 
@@ -307,7 +308,7 @@ def _null_space_by_elimination(a: Array, nu: int, intervals: int) -> tuple[Array
     with one OpenBLAS thread (the CLI's setting, :func:`ffjax.cli.serial_lapack`) and
     29.0 s / 2.4 s with two (LAPACK's QR loses most of its speed to busy-waiting threads on
     a shared CPU, its LU far less); reduced eigenvalues equal to 5e-14 relative."""
-    n_c, n_w = a.shape
+    n_w = a.shape[1]
     nx = (n_w - nu) // intervals - 2 * nu
     n_def = intervals * nx
     states, torques = _column_split(nx, nu, intervals)
