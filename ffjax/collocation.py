@@ -22,8 +22,8 @@ with exact inertia control: the smallest eigenvalue of the reduced Hessian (on t
 space of the constraint Jacobian, by eliminating the node states: :func:`_null_space`)
 decides the multiple of the identity added to ``W``, so every step's tangential part is
 a descent direction and the iteration is repelled from saddle points; steps are
-globalized by IPOPT's filter line search (equality constraints), with a second-order correction at the full step (against the
-Maratos effect) and a feasibility restoration (minimum-norm Gauss-Newton steps on the
+globalized by IPOPT's filter line search (equality constraints), with a second-order
+correction at the full step (against the Maratos effect) and a feasibility restoration (minimum-norm Gauss-Newton steps on the
 constraints) where the search fails.  The result carries the second-order conditions at
 its point (``CollocationResult.curvature``: positive at a strict local minimum).  History
 on the lemur4 paper case from the straight line: an inertia-free curvature test (on the
