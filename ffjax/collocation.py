@@ -17,23 +17,23 @@ per-interval blocks computed for all intervals at once (``vmap``: Jacobians by f
 autodiff, Hessians by central differences of the Lagrangian's
 gradient, ``HESSIAN_STEP``; :func:`_derivatives`, called once an iteration).
 
-Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian,
-with exact inertia control: the smallest eigenvalue of the reduced Hessian (on the null
-space of the constraint Jacobian, by eliminating the node states: :func:`_null_space`)
-decides the multiple of the identity added to ``W``, so every step's tangential part is
-a descent direction and the iteration is repelled from saddle points; steps are
-globalized by IPOPT's filter line search (equality constraints), with a second-order
-correction at the full step (against the Maratos effect) and a feasibility restoration (minimum-norm Gauss-Newton steps on the
-constraints) where the search fails.  The result carries the second-order conditions at
-its point (``CollocationResult.curvature``: positive at a strict local minimum).  History
-on the lemur4 paper case from the straight line: an inertia-free curvature test (on the
-step alone) converged in 6 iterations to a saddle of cost 0.3164 (three negative reduced
-eigenvalues, the lowest -0.40 relative); exact inertia control without restoration went to
-cost 0.1404 in 21 iterations, then its line search failed at a violation of 1.5.  The KKT
-matrix is factored densely (``lu_factor``) once an iteration, its solve refined once
-(``kkt_step``): with the QR its size sets
-the cost (lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line
-104 iterations in 529 s on the 2-core CPU beside another job, after about 8 min of
+Solver: full-space SQP, Newton on the KKT system with the Hessian of the Lagrangian, with
+exact inertia control: the smallest eigenvalue of the reduced Hessian (on the null space
+of the constraint Jacobian, by eliminating the node states: :func:`_null_space`) decides
+the multiple of the identity added to ``W``, so every step's tangential part is a descent
+direction and the iteration is repelled from saddle points; steps are globalized by
+IPOPT's filter line search (equality constraints), with a second-order correction at the
+full step (against the Maratos effect) and a feasibility restoration (minimum-norm
+Gauss-Newton steps on the constraints) where the search fails.  The result carries the
+second-order conditions at its point (``CollocationResult.curvature``: positive at a
+strict local minimum).  History on the lemur4 paper case from the straight line: an
+inertia-free curvature test (on the step alone) converged in 6 iterations to a saddle of
+cost 0.3164 (three negative reduced eigenvalues, the lowest -0.40 relative); exact inertia
+control without restoration went to cost 0.1404 in 21 iterations, then its line search
+failed at a violation of 1.5.  The KKT matrix is factored densely (``lu_factor``) once an
+iteration, its solve refined once (``kkt_step``): with the null space its size sets the cost
+(lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line 104
+iterations in 529 s on the 2-core CPU beside another job, after about 8 min of
 compilation; the paper-like minimum, cost 0.131795, the same point as CasADi + IPOPT's).
 
 Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
