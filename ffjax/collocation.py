@@ -260,18 +260,18 @@ def reduced_hessian(problem: ocp.Problem, w: Array, mu: Array, nu: Array, interv
     minima (the lemur4 paper case from the straight line: README, Known limits)."""
     nx = problem.n_state
     _, _, _, a, hl = _derivatives(problem, w, mu, nu, intervals)
-    return _reduced_eigh(a[:, nx:], hl[nx:, nx:], problem.system.n_joints, intervals)
+    return _reduced_eigh(a[:, nx:], hl[nx:, nx:], problem, intervals)
 
 
-def _reduced_eigh(a: Array, hl: Array, nu: int, intervals: int) -> tuple[Array, Array]:
-    z = _null_space(a, nu, intervals)
+def _reduced_eigh(a: Array, hl: Array, problem: ocp.Problem, intervals: int) -> tuple[Array, Array]:
+    z = _null_space(a, problem, intervals)
     eig, vec = jnp.linalg.eigh(z.T @ hl @ z)
     return eig, z @ vec
 
 
-def _column_split(nx: int, nu: int, intervals: int) -> tuple[np.ndarray, np.ndarray]:
+def _column_split(problem: ocp.Problem, intervals: int) -> tuple[np.ndarray, np.ndarray]:
     """Positions in the unknowns ``w`` of the node states ``x_1..x_N`` and of the torques."""
-    block = nx + 2 * nu
+    nx, nu, block, _ = _sizes(problem, intervals)
     states = (np.arange(1, intervals + 1)[:, None] * block + np.arange(nx)[None, :]).ravel() - nx
     return states, np.setdiff1d(np.arange(intervals * block + nu), states)
 
@@ -283,17 +283,17 @@ def _null_space_qr(a: Array) -> Array:
     return q[:, a.shape[0]:]
 
 
-def _null_space(a: Array, nu: int, intervals: int) -> Array:
+def _null_space(a: Array, problem: ocp.Problem, intervals: int) -> Array:
     """Orthonormal basis (columns) of the null space of the constraint Jacobian ``a`` (over
-    ``w``, ``nu`` torques, ``intervals``): :func:`_null_space_by_elimination`, or the
+    ``w``): :func:`_null_space_by_elimination`, or the
     complete QR where that is not finite or not accurate (a singular ``A_x``, an
     ill-conditioned ``Z0``).  Under ``vmap`` the ``cond`` runs both (the collocation stage
     solves its pairs one after another)."""
-    z, ok = _null_space_by_elimination(a, nu, intervals)
+    z, ok = _null_space_by_elimination(a, problem, intervals)
     return jax.lax.cond(ok, lambda: z, lambda: _null_space_qr(a))
 
 
-def _null_space_by_elimination(a: Array, nu: int, intervals: int) -> tuple[Array, Array]:
+def _null_space_by_elimination(a: Array, problem: ocp.Problem, intervals: int) -> tuple[Array, Array]:
     """The null space of ``a`` without its complete QR (n x n, n the unknowns), and whether
     the basis passed its checks (``|a Z| <= 1e-9 max |a|``, ``|Z^T Z - I| <= 1e-10``).
 
@@ -309,9 +309,8 @@ def _null_space_by_elimination(a: Array, nu: int, intervals: int) -> tuple[Array
     29.0 s / 2.4 s with two (LAPACK's QR loses most of its speed to busy-waiting threads on
     a shared CPU, its LU far less); reduced eigenvalues equal to 5e-14 relative."""
     n_w = a.shape[1]
-    nx = (n_w - nu) // intervals - 2 * nu
-    n_def = intervals * nx
-    states, torques = _column_split(nx, nu, intervals)
+    n_def = intervals * problem.n_state
+    states, torques = _column_split(problem, intervals)
     defects = a[:n_def]
     sens = -jnp.linalg.solve(defects[:, states], defects[:, torques])
     eye = jnp.eye(torques.size, dtype=a.dtype)
@@ -364,7 +363,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         second-order correction."""
         n_c = c.shape[0]
         scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-        z = _null_space(a, problem.system.n_joints, n_int)
+        z = _null_space(a, problem, n_int)
         smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
         floor = options.curvature * scale
         delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
@@ -520,7 +519,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
     # At the last measured point (the loop stops without moving): lam(t0) = d(J + mu^T c)/d x_0
     # from the x_0 columns, and the reduced Hessian.
     lam0 = g_ext[:nx] + a_ext[:, :nx].T @ lmb
-    eig, vec = _reduced_eigh(a_ext[:, nx:], hl, problem.system.n_joints, n_int)
+    eig, vec = _reduced_eigh(a_ext[:, nx:], hl, problem, n_int)
     return CollocationResult(w=w, mu=mu, nu=nu, lam0=lam0, cost=cost, max_violation=viol, stationarity=stat,
                              iterations=it, result=result, curvature=eig[0] / jnp.maximum(jnp.max(jnp.abs(eig)), 1e-300),
                              curvature_direction=vec[:, 0])

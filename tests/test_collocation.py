@@ -110,17 +110,17 @@ def test_null_space_by_elimination_spans_the_svd_null_space(solved):
     the defects made singular in the node states it falls back to the complete QR."""
     p, _, res, _ = solved
     a = jax.jacfwd(lambda v: co.constraints(p, v, INTERVALS))(res.w)
-    z, ok = co._null_space_by_elimination(a, SYSTEM.n_joints, INTERVALS)
+    z, ok = co._null_space_by_elimination(a, p, INTERVALS)
     assert bool(ok)
     z, a_np = np.asarray(z), np.asarray(a)
     z_svd = np.linalg.svd(a_np)[2][a_np.shape[0]:].T
     assert z.shape == z_svd.shape
     assert np.max(np.abs(z.T @ z - np.eye(z.shape[1]))) <= 1e-12
     assert np.max(np.abs(z @ z.T - z_svd @ z_svd.T)) <= 1e-10
-    states, _ = co._column_split(p.n_state, SYSTEM.n_joints, INTERVALS)
+    states, _ = co._column_split(p, INTERVALS)
     singular = a.at[:, states[0]].set(0.0)
-    assert not bool(co._null_space_by_elimination(singular, SYSTEM.n_joints, INTERVALS)[1])
-    z_fallback = np.asarray(co._null_space(singular, SYSTEM.n_joints, INTERVALS))
+    assert not bool(co._null_space_by_elimination(singular, p, INTERVALS)[1])
+    z_fallback = np.asarray(co._null_space(singular, p, INTERVALS))
     assert z_fallback.shape == z.shape
     assert np.max(np.abs(np.asarray(singular) @ z_fallback)) <= 1e-12 * np.max(np.abs(a_np))
     assert np.max(np.abs(z_fallback.T @ z_fallback - np.eye(z.shape[1]))) <= 1e-12
