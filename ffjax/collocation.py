@@ -30,11 +30,13 @@ strict local minimum).  History on the lemur4 paper case from the straight line:
 inertia-free curvature test (on the step alone) converged in 6 iterations to a saddle of
 cost 0.3164 (three negative reduced eigenvalues, the lowest -0.40 relative); exact inertia
 control without restoration went to cost 0.1404 in 21 iterations, then its line search
-failed at a violation of 1.5.  The KKT matrix is factored densely (``lu_factor``) once an
-iteration, its solve refined once (``kkt_step``): with the null space its size sets the cost
-(lemur4, 100 intervals: 2,804 unknowns, 2,006 constraints; from the straight line 104
-iterations in 529 s on the 2-core CPU beside another job, after about 8 min of
-compilation; the paper-like minimum, cost 0.131795, the same point as CasADi + IPOPT's).
+failed at a violation of 1.5.  The KKT system is solved in the null-space basis of the
+inertia control (``kkt_step``: Cholesky factors of ``A A^T`` and of the reduced Hessian,
+refined once), the Hessian assembled from blocks of single dynamics evaluations
+(:func:`_lagrangian_hessian_blocks`); lemur4, 100 intervals: 2,804 unknowns, 2,006
+constraints, the paper-like minimum from the straight line (cost 0.131795, the same point
+as CasADi + IPOPT's) in 104 iterations, 529 s on the 2-core CPU beside another job with
+the dense LU of the KKT matrix and the Hessian by differences of whole intervals before.
 
 Costates for shooting (spec §6, the same convention as ``benchmarks/casadi_collocation.py``
 with IPOPT): with the Lagrangian ``J + mu^T c``, ``lam(t0) = d(J + mu^T c)/d x_0``,
@@ -50,7 +52,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
+from jax.scipy.linalg import cho_factor, cho_solve
 
 from ffjax import ocp
 from ffjax.direct import DIRECT_RESULTS
@@ -189,52 +191,108 @@ def objective(problem: ocp.Problem, w: Array, intervals: int) -> Array:
     return _objective_and_constraints(problem, w, intervals)[0]
 
 
-# Relative step of the central differences of the autodiff gradient that give the
-# per-interval Hessians (error about 1e-10 relative on planar2).  Exact second derivatives
-# (``jax.hessian`` of an interval) took 59 s to compile for planar2 (one interval) against
-# 23 s for these differences (vmapped over the intervals), 2-core CPU, jax 0.10.2.
+# Relative step of the central differences of autodiff gradients that give the Hessian's
+# blocks (error about 1e-10 relative on planar2).  Exact second derivatives (``jax.hessian``
+# of an interval) took 59 s to compile for planar2 (one interval) against 23 s for these
+# differences (vmapped over the intervals), 2-core CPU, jax 0.10.2.
 HESSIAN_STEP = 6e-6
+
+
+def _hessian_by_differences(fun, y: Array) -> tuple[Array, Array]:
+    """``(grad fun(y), hessian fun(y))`` of a scalar ``fun``: the Hessian's rows as central
+    differences (``HESSIAN_STEP``) of the reverse-mode gradient at ``y +- eps_i e_i``, all
+    perturbations and the gradient at ``y`` in one ``vmap``, symmetrized."""
+    n = y.shape[0]
+    eps = HESSIAN_STEP * jnp.maximum(1.0, jnp.abs(y))
+    shifts = jnp.concatenate([jnp.diag(eps), -jnp.diag(eps), jnp.zeros((1, n), y.dtype)])
+    rows = jax.vmap(lambda e: jax.grad(fun)(y + e))(shifts)
+    diff = (rows[:n] - rows[n : 2 * n]) / (2.0 * eps[:, None])
+    return rows[2 * n], 0.5 * (diff + diff.T)
+
+
+def _lagrangian_hessian_blocks(problem: ocp.Problem, x: Array, u: Array, um: Array, mu: Array, h, t: Array):
+    """The Hessian of ``J + sum_k mu_k^T defect_k`` from Hessians of single dynamics
+    evaluations: ``(node blocks (N+1, n_x+n_u, n_x+n_u) over [x_j, u_j], interval blocks
+    (N, 2 n_x+3 n_u, 2 n_x+3 n_u) over interval k's slice)``, to be added up.
+
+    Interval k's Lagrangian is ``l_a(a) + l_b(b) + G(xm, um_k) + mu_k^T (x_{k+1} - x_k)``
+    with ``a = [x_k, u_k]``, ``b = [x_{k+1}, u_{k+1}]``, ``l = h/6 (L - mu_k^T f)`` at the
+    nodes, ``G = 4h/6 (L - mu_k^T f)`` at the midpoint and ``xm = (x_k + x_{k+1})/2
+    + h/8 (f(a) - f(b))``.  By the chain rule its Hessian is ``hess l_a + hess l_b
+    + J^T hess G J + sum_i c_i hess xm_i`` with ``J = d(xm, um_k)/dv``, ``c = dG/dxm`` and
+    ``hess xm_i = h/8 (hess f_i(a) - hess f_i(b))``.  The node terms are linear in their
+    covector, so the two intervals at a node add into one Hessian there, of
+    ``w_j L + beta_j^T f`` (``w_j`` h/6 per adjacent interval).  Each Hessian is of one
+    dynamics evaluation in ``n_x + n_u`` unknowns instead of three in the interval's
+    ``2 n_x + 3 n_u``: at lemur4 study pair 0's SQP point (100 intervals, 2-core CPU,
+    2026-12-18) the whole derivatives call took 6.08 s with central differences of the
+    interval Lagrangians' gradients (104 per interval) and 2.10 s this way; against the
+    forward-over-reverse Hessian (exact, but 389 s to compile) the two err by at most
+    7.8e-8 and 1.4e-7 of its largest entry, both at one stiff diagonal entry (a joint angle
+    at a swing node); ``benchmarks/collocation_bench.py``."""
+    nx, nu = problem.n_state, problem.system.n_joints
+    tn = jnp.arange(x.shape[0]) * h
+    node_f = lambda y, tt: ocp.dynamics(problem, y[:nx], y[nx:], tt)  # noqa: E731
+    f, jf = jax.vmap(lambda y, tt: value_and_jacobian(lambda yy: node_f(yy, tt), y))(jnp.concatenate([x, u], 1), tn)
+    xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
+
+    def midpoint(y, tt, mk):
+        def g(yy):
+            return 4 * h / 6 * (problem.cost(yy[:nx], yy[nx:], tt, problem.system) - jnp.dot(mk, node_f(yy, tt)))
+
+        return _hessian_by_differences(g, y)
+
+    grad_m, hess_m = jax.vmap(midpoint)(jnp.concatenate([xm, um], 1), t + h / 2, mu)
+    c = grad_m[:, :nx]
+    # J = d(xm, um_k)/d[x_k, u_k, um_k, x_{k+1}, u_{k+1}], (N, n_x+n_u, 2 n_x+3 n_u)
+    n_int, eye_x = um.shape[0], jnp.eye(nx, dtype=x.dtype)
+    d_xm = jnp.concatenate([0.5 * eye_x + h / 8 * jf[:-1, :, :nx], h / 8 * jf[:-1, :, nx:],
+                            jnp.zeros((n_int, nx, nu), x.dtype), 0.5 * eye_x - h / 8 * jf[1:, :, :nx],
+                            -h / 8 * jf[1:, :, nx:]], axis=2)
+    d_um = jnp.zeros((n_int, nu, 2 * nx + 3 * nu), x.dtype).at[:, :, nx + nu : nx + 2 * nu].set(jnp.eye(nu))
+    jac = jnp.concatenate([d_xm, d_um], axis=1)
+    interval_blocks = jnp.einsum("kia,kij,kjb->kab", jac, hess_m, jac)
+    pad = jnp.zeros((1, nx), x.dtype)
+    beta = (jnp.concatenate([-h / 6 * mu + h / 8 * c, pad]) + jnp.concatenate([pad, -h / 6 * mu - h / 8 * c]))
+    weight = h / 6 * (jnp.ones(x.shape[0], x.dtype).at[1:-1].set(2.0))
+
+    def node(y, tt, wj, bj):
+        return _hessian_by_differences(lambda yy: wj * problem.cost(yy[:nx], yy[nx:], tt, problem.system)
+                                       + jnp.dot(bj, node_f(yy, tt)), y)[1]
+
+    return jax.vmap(node)(jnp.concatenate([x, u], 1), tn, weight, beta), interval_blocks
 
 
 def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int):
     """Cost, its gradient, the constraints, their Jacobian and the Hessian of the Lagrangian
     ``J + sum_k mu_k^T defect_k + nu^T psi``, over the extended unknowns (with ``x_0``),
-    assembled densely from per-interval blocks.
+    assembled densely from blocks computed for all intervals at once.
 
     Per interval: the Jacobian of ``[defect, cost]`` by forward mode (all tangents in one
-    ``vmap``, the primal shared) and the Hessian's rows as central differences
-    (``HESSIAN_STEP``) of the reverse-mode gradient of ``cost + mu_k^T defect`` at
-    ``v +- eps_i e_i`` (both signs in one ``vmap``).  The SQP measures each iterate by one
-    call, so its program holds each derivative once; before, the Jacobian and the Hessian
-    were traced twice (the iteration and the final curvature) and the cost and constraints
-    three times (the line search): planar2, 20 intervals, 2-core CPU, the collocation
-    stage's lowering and compilation took 405 s then and 201 s now (each beside another
-    compilation).  All derivatives as reverse-mode passes in one ``vmap`` (the Jacobian's
-    rows from unit cotangents) compiled faster still (121 s) but ran 2.2x slower on lemur4
-    (30.2 s against 13.5 s a call, 100 intervals).  psi's terms by ``jax.jacfwd`` and
-    ``jax.hessian``."""
-    nx, _, block, n_ext = _sizes(problem, intervals)
+    ``vmap``, the primal shared); the Hessian from blocks of single dynamics evaluations
+    (:func:`_lagrangian_hessian_blocks`).  The SQP measures each iterate by one call, so its
+    program holds each derivative once; before, the Jacobian and the Hessian were traced
+    twice (the iteration and the final curvature) and the cost and constraints three times
+    (the line search): planar2, 20 intervals, 2-core CPU, the collocation stage's lowering
+    and compilation took 405 s then and 201 s after.  All derivatives as reverse-mode passes
+    in one ``vmap`` (the Jacobian's rows from unit cotangents) compiled faster still (121 s)
+    but ran 2.2x slower on lemur4.  psi's terms by ``jax.jacfwd`` and ``jax.hessian``."""
+    nx, n_u, block, n_ext = _sizes(problem, intervals)
     h, t = _mesh(problem, intervals)
     idx = _slices(problem, intervals)
     v = _extended(problem, w)[idx]
-    nv = v.shape[1]
 
-    def local(tk, vk, mk):
+    def local(tk, vk):
         def stacked(vv):
             defect, cost = _interval(problem, h, tk, vv)
             return jnp.concatenate([defect, cost[None]])
 
-        def lagrangian(vv):
-            val = stacked(vv)
-            return val[nx] + jnp.dot(mk, val[:nx])
-
         val, jac = value_and_jacobian(stacked, vk)
-        eps = HESSIAN_STEP * jnp.maximum(1.0, jnp.abs(vk))
-        rows = jax.vmap(lambda e: jax.grad(lagrangian)(vk + e))(jnp.concatenate([jnp.diag(eps), -jnp.diag(eps)]))
-        diff = (rows[:nv] - rows[nv:]) / (2.0 * eps[:, None])
-        return val[:nx], val[nx], jac[:nx], jac[nx], 0.5 * (diff + diff.T)
+        return val[:nx], val[nx], jac[:nx], jac[nx]
 
-    defect, cost, jac, grad, hess = jax.vmap(local)(t, v, mu)
+    defect, cost, jac, grad = jax.vmap(local)(t, v)
+    x, u, um = unpack(problem, w, intervals)
+    node_blocks, interval_blocks = _lagrangian_hessian_blocks(problem, x, u, um, mu, h, t)
     fin = slice(intervals * block, intervals * block + nx)
     x_n = _extended(problem, w)[fin]
     psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
@@ -245,7 +303,9 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
     rows = jnp.arange(n_def).reshape(intervals, nx)
     a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
     a = a.at[n_def:, fin].set(dpsi)
-    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(hess)
+    nodes = jnp.arange(intervals + 1)[:, None] * block + jnp.arange(nx + n_u)[None, :]
+    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(interval_blocks)
+    hl = hl.at[nodes[:, :, None], nodes[:, None, :]].add(node_blocks)
     return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a, hl.at[fin, fin].add(hpsi)
 
 
@@ -333,6 +393,55 @@ def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -
     return jnp.sum(costs), jnp.concatenate([defects.ravel(), psi])
 
 
+def _newton_step(problem: ocp.Problem, intervals: int, curvature: float, g: Array, c: Array, a: Array, hl: Array):
+    """The SQP's Newton step ``d`` (over ``w``) and new multipliers, with ``W = hl + delta I``
+    and ``delta`` the inertia correction computed exactly: with ``Z`` an orthonormal basis
+    of the null space of ``A`` (:func:`_null_space`), ``Z^T W Z = Z^T hl Z + delta I``, so
+    ``delta = 0`` when the smallest eigenvalue ``e`` of ``Z^T hl Z`` is at least
+    ``kappa * scale`` (``kappa = curvature``, ``scale = max |diag hl|``), else
+    ``2 (kappa * scale - e)`` (the reduced Hessian then has its
+    negative curvature reflected, as IPOPT's growing ``delta`` overshoots the needed one
+    by up to 8x).  The KKT matrix then has the inertia of a minimum, ``(n, m, 0)``, and
+    the step's tangential part is a descent direction: the iteration is repelled from
+    saddle points.  (A test on the step alone, inertia-free, let the SQP converge to a
+    saddle on the lemur4 paper case, cost 0.3164.)
+
+    The KKT system is solved in the same basis (the null-space method): the step's
+    normal part from ``A A^T`` (Cholesky), its tangential part from ``Z^T W Z``
+    (Cholesky), the multipliers as the least-squares solution of ``A^T lmb = r``; one
+    step of iterative refinement against the KKT matrix.  It replaced a dense LU of the
+    whole KKT matrix (lemur4, 100 intervals: 4,810 rows, 2.45 s a factorization on the
+    2-core CPU against about 0.6 s for ``A A^T`` and its Cholesky; ``Z^T hl Z`` was
+    already formed for the inertia).  Also returns the solve (for the second-order
+    correction) and the Cholesky factor of ``A A^T`` (for the restoration)."""
+    scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
+    z = _null_space(a, problem, intervals)
+    reduced = z.T @ hl @ z
+    smallest = jnp.linalg.eigvalsh(reduced)[0]
+    floor = curvature * scale
+    delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
+    reduced_factor = cho_factor(reduced + delta * jnp.eye(reduced.shape[0], dtype=g.dtype))
+    normal_factor = cho_factor(a @ a.T)
+
+    def w_times(d):
+        return hl @ d + delta * d
+
+    def once(r_g, r_c):
+        d = a.T @ cho_solve(normal_factor, r_c)
+        d = d + z @ cho_solve(reduced_factor, z.T @ (r_g - w_times(d)))
+        return d, cho_solve(normal_factor, a @ (r_g - w_times(d)))
+
+    def solve(rhs):
+        """``(d, lmb)`` of ``[[W, A^T], [A, 0]] [d; lmb] = rhs``, refined once."""
+        r_g, r_c = rhs[: g.shape[0]], rhs[g.shape[0] :]
+        d, lmb = once(r_g, r_c)
+        dd, dl = once(r_g - w_times(d) - a.T @ lmb, r_c - a @ d)
+        return jnp.concatenate([d + dd, lmb + dl])
+
+    sol = solve(-jnp.concatenate([g, c]))
+    return sol[: g.shape[0]], sol[g.shape[0] :], solve, delta, normal_factor
+
+
 def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Collocation()) -> CollocationResult:
     """SQP from the unknowns ``w0`` (:func:`pack`, :func:`guess_from_samples`).  Jittable and
     vmappable over pairs (every lane keeps its own result code and iteration count)."""
@@ -350,43 +459,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         return lmb[:n_def].reshape(n_int, nx), lmb[n_def:]
 
     def kkt_step(g, c, a, hl):
-        """Newton step ``d`` and new multipliers, with ``W = hl + delta I`` and ``delta`` the
-        inertia correction computed exactly: with ``Z`` an orthonormal basis of the null
-        space of ``A`` (:func:`_null_space`), ``Z^T W Z = Z^T hl Z + delta I``, so
-        ``delta = 0`` when the smallest eigenvalue ``e`` of ``Z^T hl Z`` is at least
-        ``kappa * scale``, else ``2 (kappa * scale - e)`` (the reduced Hessian then has its
-        negative curvature reflected, as IPOPT's growing ``delta`` overshoots the needed one
-        by up to 8x).  The KKT matrix then has the inertia of a minimum, ``(n, m, 0)``, and
-        the step's tangential part is a descent direction: the iteration is repelled from
-        saddle points.  (A test on the step alone, inertia-free, let the SQP converge to a
-        saddle on the lemur4 paper case, cost 0.3164.)  Also returns the solve, for the
-        second-order correction."""
-        n_c = c.shape[0]
-        scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-        z = _null_space(a, problem, n_int)
-        smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
-        floor = options.curvature * scale
-        delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
-        w_reg = hl + delta * jnp.eye(n_w, dtype=g.dtype)
-        kkt = jnp.block([[w_reg, a.T], [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]])
-        lu = lu_factor(kkt)
-
-        def solve(rhs):
-            """``kkt^-1 rhs`` with one step of iterative refinement against the KKT matrix
-            without the small (2, 2) block: that block alone makes a step solve
-            ``A d = -c + 1e-14 scale lmb``, a violation floor of about 1e-14 scale |lmb|.
-            On lemur4 study pair 0 (seed 0) Newton converged at iteration 128 to a violation
-            of 2.2e-10, above the 1e-10 tolerance, and the SQP then cycled between that
-            point and one 4.8e-6 away (violation 2.4e-12, stationarity 1.1e-4, multipliers
-            kept: the restoration's) until its cap of 200 iterations; with the refinement
-            it ends successful there (violation 8.4e-12).  The LU is reused: one
-            matrix-vector product and one more pair of triangular solves."""
-            sol = lu_solve(lu, rhs)
-            d, lmb = sol[:n_w], sol[n_w:]
-            return sol + lu_solve(lu, rhs - jnp.concatenate([w_reg @ d + a.T @ lmb, a @ d]))
-
-        sol = solve(-jnp.concatenate([g, c]))
-        return sol[:n_w], sol[n_w:], solve, delta
+        return _newton_step(problem, n_int, options.curvature, g, c, a, hl)
 
     def in_filter(filt, theta, phi):
         return jnp.any((theta >= filt[0]) & (phi >= filt[1]))
@@ -407,7 +480,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         a single loop, so the program holds the cost and constraints once."""
         cost, g, c, a, hl = m
         theta_max, theta_min = bounds
-        d, lmb_new, kkt_solve, delta = kkt_step(g, c, a, hl)
+        d, lmb_new, kkt_solve, delta, normal_factor = kkt_step(g, c, a, hl)
         theta = jnp.sum(jnp.abs(c))
         slope = g @ d
 
@@ -446,7 +519,7 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
             w_soc = jax.lax.cond(to_search & (th_t >= theta), lambda: point + kkt_solve(jnp.concatenate(
                 [jnp.zeros(n_w, w.dtype), -c_t]))[:n_w], lambda: w_soc)
             to_restore = (phase == search) & ~ok & (i >= options.max_backtracks)
-            d_r = jax.lax.cond(to_restore, lambda: -a.T @ cho_solve(cho_factor(a @ a.T), c), lambda: d_r)
+            d_r = jax.lax.cond(to_restore, lambda: -a.T @ cho_solve(normal_factor, c), lambda: d_r)
             ends = (phase == restore) & ~ok & (i >= options.max_backtracks)
             phase_next = jnp.where(ok, phase, jnp.where(to_search, search, jnp.where(
                 to_restore, restore, jnp.where(ends, failed, phase))))

@@ -85,20 +85,80 @@ def test_sqp_converges_to_a_kkt_point(solved, lagrangian_gradient):
     assert float(jnp.max(jnp.abs(lagrangian_gradient(res.w, lmb)))) <= 1e-7 * float(jnp.max(jnp.abs(grad_j)))
 
 
-def test_second_order_conditions_at_the_optimum(solved, lagrangian_gradient):
-    """A strict local minimum: the Lagrangian's Hessian is positive definite on the null
-    space of the constraint Jacobian.  The solver's curvature (per-interval blocks, QR
-    null space) against an independent one: central differences of the whole Lagrangian's
-    reverse-mode gradient, ``jacfwd`` of the plain constraints, numpy's SVD null space."""
-    p, _, res, _ = solved
-    w, lmb = np.asarray(res.w), jnp.concatenate([res.mu.ravel(), res.nu])
+def _whole_hessian(lagrangian_gradient, w, lmb):
+    """The Lagrangian's Hessian over ``w``: central differences of its reverse-mode
+    gradient through the plain cost and constraints (no per-interval blocks)."""
+    w = np.asarray(w)
     eps = 1e-5 * np.maximum(1.0, np.abs(w))
     rows = [np.asarray(lagrangian_gradient(jnp.asarray(w + e), lmb) - lagrangian_gradient(jnp.asarray(w - e), lmb))
             for e in np.diag(eps)]
     hess = np.asarray(rows) / (2.0 * eps[:, None])
+    return 0.5 * (hess + hess.T)
+
+
+def test_hessian_blocks_agree_with_the_whole_lagrangian(solved, lagrangian_gradient):
+    """The SQP's Hessian (blocks of single dynamics evaluations at the nodes and midpoints,
+    put together by the chain rule) equals the whole Lagrangian's, at a point off the
+    optimum with random multipliers (every covector and coupling term nonzero)."""
+    p, _, res, _ = solved
+    rng = np.random.default_rng(3)
+    w = res.w + 0.05 * jnp.asarray(rng.normal(size=res.w.shape))
+    mu = jnp.asarray(rng.normal(size=res.mu.shape))
+    nu = jnp.asarray(rng.normal(size=res.nu.shape))
+    hl = np.asarray(jax.jit(lambda *m: co._derivatives(p, *m, INTERVALS)[4])(w, mu, nu))[p.n_state:, p.n_state:]
+    whole = _whole_hessian(lagrangian_gradient, w, jnp.concatenate([mu.ravel(), nu]))
+    assert np.max(np.abs(hl - whole)) <= 1e-6 * np.max(np.abs(whole))
+
+
+def test_newton_step_solves_the_kkt_system(solved):
+    """The SQP's step (null-space method: Cholesky factors of ``A A^T`` and of the reduced
+    Hessian) against numpy's dense solve of the KKT system with the same inertia correction,
+    at the optimum, at a point off it with random multipliers, and there with the Hessian
+    negated (negative curvature, so a correction); with it the reduced Hessian has no
+    eigenvalue below the floor."""
+    p, _, res, _ = solved
+    nx, kappa = p.n_state, co.Collocation().curvature
+    rng = np.random.default_rng(5)
+    points = [(res.w, res.mu, res.nu),
+              (res.w + 0.05 * jnp.asarray(rng.normal(size=res.w.shape)), jnp.asarray(rng.normal(size=res.mu.shape)),
+               jnp.asarray(rng.normal(size=res.nu.shape)))]
+    derivatives = jax.jit(lambda *m: co._derivatives(p, *m, INTERVALS))
+
+    @jax.jit
+    def step(g, c, a, hl):
+        d, lmb, _, delta, _ = co._newton_step(p, INTERVALS, kappa, g, c, a, hl)
+        return d, lmb, delta
+
+    cases = [(g[nx:], c, a[:, nx:], hl[nx:, nx:]) for _, g, c, a, hl in (derivatives(*m) for m in points)]
+    cases.append(cases[1][:3] + (-cases[1][3],))  # negative curvature: the correction must act
+    for k, (g, c, a, hl) in enumerate(cases):
+        d, lmb, delta = step(g, c, a, hl)
+        if k != 1:  # none at the strict minimum, one where the curvature is negative
+            assert (float(delta) > 0.0) == (k == 2)
+        g, c, a, hl, delta = (np.asarray(v) for v in (g, c, a, hl, delta))
+        n_w, n_c = g.size, c.size
+        kkt = np.block([[hl + delta * np.eye(n_w), a.T], [a, np.zeros((n_c, n_c))]])
+        dense = np.linalg.solve(kkt, -np.concatenate([g, c]))
+        if k == 0:  # at the optimum the step is rounding: compare it with the unknowns' size
+            assert np.max(np.abs(np.asarray(d) - dense[:n_w])) <= 1e-12 * np.max(np.abs(np.asarray(res.w)))
+        else:
+            assert np.max(np.abs(np.asarray(d) - dense[:n_w])) <= 1e-8 * np.max(np.abs(dense[:n_w]))
+        assert np.max(np.abs(np.asarray(lmb) - dense[n_w:])) <= 1e-8 * np.max(np.abs(dense[n_w:]))
+        z = np.linalg.svd(a)[2][n_c:].T
+        floor = kappa * np.max(np.abs(np.diag(hl)))
+        assert np.linalg.eigvalsh(z.T @ hl @ z)[0] + delta >= floor * (1.0 - 1e-6)
+
+
+def test_second_order_conditions_at_the_optimum(solved, lagrangian_gradient):
+    """A strict local minimum: the Lagrangian's Hessian is positive definite on the null
+    space of the constraint Jacobian.  The solver's curvature (Hessian blocks, elimination
+    null space) against an independent one: central differences of the whole Lagrangian's
+    reverse-mode gradient, ``jacfwd`` of the plain constraints, numpy's SVD null space."""
+    p, _, res, _ = solved
+    hess = _whole_hessian(lagrangian_gradient, res.w, jnp.concatenate([res.mu.ravel(), res.nu]))
     a = np.asarray(jax.jacfwd(lambda v: co.constraints(p, v, INTERVALS))(res.w))
     z = np.linalg.svd(a)[2][a.shape[0]:].T
-    eig = np.linalg.eigvalsh(z.T @ (0.5 * (hess + hess.T)) @ z)
+    eig = np.linalg.eigvalsh(z.T @ hess @ z)
     relative = eig[0] / np.max(np.abs(eig))
     assert relative > 0.0 and float(res.curvature) > 0.0
     assert abs(float(res.curvature) - relative) <= 1e-4 * relative
