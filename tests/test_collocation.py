@@ -75,6 +75,13 @@ def lagrangian_gradient(solved):
     return jax.jit(jax.grad(lagrangian))
 
 
+@pytest.fixture(scope="module")
+def derivatives(solved):
+    """The SQP's measurement of an iterate (``_derivatives``), compiled once for the tests."""
+    p = solved[0]
+    return jax.jit(lambda w, mu, nu: co._derivatives(p, w, mu, nu, INTERVALS))
+
+
 def test_sqp_converges_to_a_kkt_point(solved, lagrangian_gradient):
     p, _, res, _ = solved
     assert int(res.result) == co.COLLOCATION_RESULTS.successful
@@ -96,7 +103,7 @@ def _whole_hessian(lagrangian_gradient, w, lmb):
     return 0.5 * (hess + hess.T)
 
 
-def test_hessian_blocks_agree_with_the_whole_lagrangian(solved, lagrangian_gradient):
+def test_hessian_blocks_agree_with_the_whole_lagrangian(solved, lagrangian_gradient, derivatives):
     """The SQP's Hessian (blocks of single dynamics evaluations at the nodes and midpoints,
     put together by the chain rule) equals the whole Lagrangian's, at a point off the
     optimum with random multipliers (every covector and coupling term nonzero)."""
@@ -105,12 +112,12 @@ def test_hessian_blocks_agree_with_the_whole_lagrangian(solved, lagrangian_gradi
     w = res.w + 0.05 * jnp.asarray(rng.normal(size=res.w.shape))
     mu = jnp.asarray(rng.normal(size=res.mu.shape))
     nu = jnp.asarray(rng.normal(size=res.nu.shape))
-    hl = np.asarray(jax.jit(lambda *m: co._derivatives(p, *m, INTERVALS)[4])(w, mu, nu))[p.n_state:, p.n_state:]
+    hl = np.asarray(derivatives(w, mu, nu)[4])[p.n_state:, p.n_state:]
     whole = _whole_hessian(lagrangian_gradient, w, jnp.concatenate([mu.ravel(), nu]))
     assert np.max(np.abs(hl - whole)) <= 1e-6 * np.max(np.abs(whole))
 
 
-def test_newton_step_solves_the_kkt_system(solved):
+def test_newton_step_solves_the_kkt_system(solved, derivatives):
     """The SQP's step (null-space method: Cholesky factors of ``A A^T`` and of the reduced
     Hessian) against numpy's dense solve of the KKT system with the same inertia correction,
     at the optimum, at a point off it with random multipliers, and there with the Hessian
@@ -122,7 +129,6 @@ def test_newton_step_solves_the_kkt_system(solved):
     points = [(res.w, res.mu, res.nu),
               (res.w + 0.05 * jnp.asarray(rng.normal(size=res.w.shape)), jnp.asarray(rng.normal(size=res.mu.shape)),
                jnp.asarray(rng.normal(size=res.nu.shape)))]
-    derivatives = jax.jit(lambda *m: co._derivatives(p, *m, INTERVALS))
 
     @jax.jit
     def step(g, c, a, hl):
