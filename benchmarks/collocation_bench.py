@@ -77,18 +77,6 @@ def hessian_by_intervals(problem, w, mu, intervals):
     return jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(hess)
 
 
-def hessian_by_blocks(problem, w, mu, intervals):
-    """The library's Hessian alone (psi's term left out), for the comparison."""
-    nx, n_u, block, n_ext = co._sizes(problem, intervals)
-    h, t = co._mesh(problem, intervals)
-    x, u, um = co.unpack(problem, w, intervals)
-    node_blocks, interval_blocks = co._lagrangian_hessian_blocks(problem, x, u, um, mu, h, t)
-    idx = co._slices(problem, intervals)
-    nodes = jnp.arange(intervals + 1)[:, None] * block + jnp.arange(nx + n_u)[None, :]
-    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(interval_blocks)
-    return hl.at[nodes[:, :, None], nodes[:, None, :]].add(node_blocks)
-
-
 def dense_step(problem, intervals, kappa, g, c, a, hl):
     """Baseline: the same inertia correction, then a dense LU of the whole KKT matrix (with
     a -1e-14 scale (2, 2) block) and one step of refinement."""
@@ -146,7 +134,7 @@ def main():
 
     (_, g, c, a, hl), rows["derivatives"] = timed(lambda w, mu, nu: co._derivatives(p, w, mu, nu, n_int), w, mu, nu,
                                                   repeats=reps)
-    blocks, rows["hessian_by_blocks"] = timed(lambda w, mu: hessian_by_blocks(p, w, mu, n_int), w, mu, repeats=reps)
+    blocks, rows["hessian_by_blocks"] = timed(lambda w, mu: co._lagrangian_hessian(p, w, mu, n_int), w, mu, repeats=reps)
     whole, rows["hessian_by_intervals (baseline)"] = timed(lambda w, mu: hessian_by_intervals(p, w, mu, n_int), w, mu,
                                                            repeats=reps)
     rows["hessian_by_intervals (baseline)"]["max_difference_relative"] = relative_difference(blocks, whole)

@@ -33,7 +33,7 @@ control without restoration went to cost 0.1404 in 21 iterations, then its line 
 failed at a violation of 1.5.  The KKT system is solved in the null-space basis of the
 inertia control (``kkt_step``: Cholesky factors of ``A A^T`` and of the reduced Hessian,
 refined once), the Hessian assembled from blocks of single dynamics evaluations
-(:func:`_lagrangian_hessian_blocks`); lemur4, 100 intervals: 2,804 unknowns, 2,006
+(:func:`_lagrangian_hessian`); lemur4, 100 intervals: 2,804 unknowns, 2,006
 constraints, the paper-like minimum from the straight line (cost 0.131795, the same point
 as CasADi + IPOPT's) in 104 iterations, 529 s on the 2-core CPU beside another job with
 the dense LU of the KKT matrix and the Hessian by differences of whole intervals before.
@@ -210,10 +210,11 @@ def _hessian_by_differences(fun, y: Array) -> tuple[Array, Array]:
     return rows[2 * n], 0.5 * (diff + diff.T)
 
 
-def _lagrangian_hessian_blocks(problem: ocp.Problem, x: Array, u: Array, um: Array, mu: Array, h, t: Array):
-    """The Hessian of ``J + sum_k mu_k^T defect_k`` from Hessians of single dynamics
-    evaluations: ``(node blocks (N+1, n_x+n_u, n_x+n_u) over [x_j, u_j], interval blocks
-    (N, 2 n_x+3 n_u, 2 n_x+3 n_u) over interval k's slice)``, to be added up.
+def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, intervals: int) -> Array:
+    """The Hessian of ``J + sum_k mu_k^T defect_k`` over the extended unknowns (with
+    ``x_0``; psi's term is not in it), put together from Hessians of single dynamics
+    evaluations: one block over ``[x_j, u_j]`` per node, one over interval k's slice per
+    interval (its midpoint's, through ``xm``).
 
     Interval k's Lagrangian is ``l_a(a) + l_b(b) + G(xm, um_k) + mu_k^T (x_{k+1} - x_k)``
     with ``a = [x_k, u_k]``, ``b = [x_{k+1}, u_{k+1}]``, ``l = h/6 (L - mu_k^T f)`` at the
@@ -230,10 +231,12 @@ def _lagrangian_hessian_blocks(problem: ocp.Problem, x: Array, u: Array, um: Arr
     forward-over-reverse Hessian (exact, but 389 s to compile) the two err by at most
     7.8e-8 and 1.4e-7 of its largest entry, both at one stiff diagonal entry (a joint angle
     at a swing node); ``benchmarks/collocation_bench.py``."""
-    nx, nu = problem.n_state, problem.system.n_joints
-    tn = jnp.arange(x.shape[0]) * h
+    nx, nu, block, n_ext = _sizes(problem, intervals)
+    h, t = _mesh(problem, intervals)
+    x, u, um = unpack(problem, w, intervals)
+    tn, y_nodes = jnp.arange(intervals + 1) * h, jnp.concatenate([x, u], 1)
     node_f = lambda y, tt: ocp.dynamics(problem, y[:nx], y[nx:], tt)  # noqa: E731
-    f, jf = jax.vmap(lambda y, tt: value_and_jacobian(lambda yy: node_f(yy, tt), y))(jnp.concatenate([x, u], 1), tn)
+    f, jf = jax.vmap(lambda y, tt: value_and_jacobian(lambda yy: node_f(yy, tt), y))(y_nodes, tn)
     xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
 
     def midpoint(y, tt, mk):
@@ -245,22 +248,26 @@ def _lagrangian_hessian_blocks(problem: ocp.Problem, x: Array, u: Array, um: Arr
     grad_m, hess_m = jax.vmap(midpoint)(jnp.concatenate([xm, um], 1), t + h / 2, mu)
     c = grad_m[:, :nx]
     # J = d(xm, um_k)/d[x_k, u_k, um_k, x_{k+1}, u_{k+1}], (N, n_x+n_u, 2 n_x+3 n_u)
-    n_int, eye_x = um.shape[0], jnp.eye(nx, dtype=x.dtype)
+    eye_x = jnp.eye(nx, dtype=x.dtype)
     d_xm = jnp.concatenate([0.5 * eye_x + h / 8 * jf[:-1, :, :nx], h / 8 * jf[:-1, :, nx:],
-                            jnp.zeros((n_int, nx, nu), x.dtype), 0.5 * eye_x - h / 8 * jf[1:, :, :nx],
+                            jnp.zeros((intervals, nx, nu), x.dtype), 0.5 * eye_x - h / 8 * jf[1:, :, :nx],
                             -h / 8 * jf[1:, :, nx:]], axis=2)
-    d_um = jnp.zeros((n_int, nu, 2 * nx + 3 * nu), x.dtype).at[:, :, nx + nu : nx + 2 * nu].set(jnp.eye(nu))
+    d_um = jnp.zeros((intervals, nu, 2 * nx + 3 * nu), x.dtype).at[:, :, nx + nu : nx + 2 * nu].set(jnp.eye(nu))
     jac = jnp.concatenate([d_xm, d_um], axis=1)
     interval_blocks = jnp.einsum("kia,kij,kjb->kab", jac, hess_m, jac)
     pad = jnp.zeros((1, nx), x.dtype)
-    beta = (jnp.concatenate([-h / 6 * mu + h / 8 * c, pad]) + jnp.concatenate([pad, -h / 6 * mu - h / 8 * c]))
-    weight = h / 6 * (jnp.ones(x.shape[0], x.dtype).at[1:-1].set(2.0))
+    beta = jnp.concatenate([-h / 6 * mu + h / 8 * c, pad]) + jnp.concatenate([pad, -h / 6 * mu - h / 8 * c])
+    weight = h / 6 * jnp.ones(intervals + 1, x.dtype).at[1:-1].set(2.0)
 
     def node(y, tt, wj, bj):
         return _hessian_by_differences(lambda yy: wj * problem.cost(yy[:nx], yy[nx:], tt, problem.system)
                                        + jnp.dot(bj, node_f(yy, tt)), y)[1]
 
-    return jax.vmap(node)(jnp.concatenate([x, u], 1), tn, weight, beta), interval_blocks
+    node_blocks = jax.vmap(node)(y_nodes, tn, weight, beta)
+    idx = _slices(problem, intervals)
+    nodes = jnp.arange(intervals + 1)[:, None] * block + jnp.arange(nx + nu)[None, :]
+    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(interval_blocks)
+    return hl.at[nodes[:, :, None], nodes[:, None, :]].add(node_blocks)
 
 
 def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int):
@@ -270,14 +277,14 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
 
     Per interval: the Jacobian of ``[defect, cost]`` by forward mode (all tangents in one
     ``vmap``, the primal shared); the Hessian from blocks of single dynamics evaluations
-    (:func:`_lagrangian_hessian_blocks`).  The SQP measures each iterate by one call, so its
+    (:func:`_lagrangian_hessian`).  The SQP measures each iterate by one call, so its
     program holds each derivative once; before, the Jacobian and the Hessian were traced
     twice (the iteration and the final curvature) and the cost and constraints three times
     (the line search): planar2, 20 intervals, 2-core CPU, the collocation stage's lowering
     and compilation took 405 s then and 201 s after.  All derivatives as reverse-mode passes
     in one ``vmap`` (the Jacobian's rows from unit cotangents) compiled faster still (121 s)
     but ran 2.2x slower on lemur4.  psi's terms by ``jax.jacfwd`` and ``jax.hessian``."""
-    nx, n_u, block, n_ext = _sizes(problem, intervals)
+    nx, _, block, n_ext = _sizes(problem, intervals)
     h, t = _mesh(problem, intervals)
     idx = _slices(problem, intervals)
     v = _extended(problem, w)[idx]
@@ -291,8 +298,6 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
         return val[:nx], val[nx], jac[:nx], jac[nx]
 
     defect, cost, jac, grad = jax.vmap(local)(t, v)
-    x, u, um = unpack(problem, w, intervals)
-    node_blocks, interval_blocks = _lagrangian_hessian_blocks(problem, x, u, um, mu, h, t)
     fin = slice(intervals * block, intervals * block + nx)
     x_n = _extended(problem, w)[fin]
     psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
@@ -303,9 +308,7 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
     rows = jnp.arange(n_def).reshape(intervals, nx)
     a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
     a = a.at[n_def:, fin].set(dpsi)
-    nodes = jnp.arange(intervals + 1)[:, None] * block + jnp.arange(nx + n_u)[None, :]
-    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(interval_blocks)
-    hl = hl.at[nodes[:, :, None], nodes[:, None, :]].add(node_blocks)
+    hl = _lagrangian_hessian(problem, w, mu, intervals)
     return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a, hl.at[fin, fin].add(hpsi)
 
 
