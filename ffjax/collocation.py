@@ -415,8 +415,11 @@ def _newton_step(problem: ocp.Problem, intervals: int, curvature: float, g: Arra
     step of iterative refinement against the KKT matrix.  It replaced a dense LU of the
     whole KKT matrix (lemur4, 100 intervals: 4,810 rows, 2.45 s a factorization on the
     2-core CPU against about 0.6 s for ``A A^T`` and its Cholesky; ``Z^T hl Z`` was
-    already formed for the inertia).  Also returns the solve (for the second-order
-    correction) and the Cholesky factor of ``A A^T`` (for the restoration)."""
+    already formed for the inertia), and it has no regularizing (2, 2) block: the LU's
+    ``-1e-14 scale I`` there set a violation floor of about ``1e-14 scale |lmb|`` (lemur4
+    study pair 0 cycled at a violation of 2.2e-10 until its solve was refined).  Also returns
+    the solve (for the second-order correction) and the Cholesky factor of ``A A^T`` (for
+    the restoration)."""
     scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
     z = _null_space(a, problem, intervals)
     reduced = z.T @ hl @ z
