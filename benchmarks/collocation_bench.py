@@ -82,9 +82,7 @@ def dense_step(problem, intervals, kappa, g, c, a, hl):
     a -1e-14 scale (2, 2) block) and one step of refinement."""
     n_w, n_c = g.shape[0], c.shape[0]
     scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-    z = co._null_space(a, problem, intervals)
-    smallest = jnp.linalg.eigvalsh(z.T @ hl @ z)[0]
-    delta = jnp.where(smallest >= kappa * scale, 0.0, 2.0 * (kappa * scale - smallest))
+    delta = co._inertia_correction(problem, intervals, kappa, a, hl)[2]
     w_reg = hl + delta * jnp.eye(n_w, dtype=g.dtype)
     lu = lu_factor(jnp.block([[w_reg, a.T], [a, -1e-14 * scale * jnp.eye(n_c, dtype=g.dtype)]]))
     rhs = -jnp.concatenate([g, c])

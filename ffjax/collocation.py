@@ -396,6 +396,18 @@ def _objective_and_constraints(problem: ocp.Problem, w: Array, intervals: int) -
     return jnp.sum(costs), jnp.concatenate([defects.ravel(), psi])
 
 
+def _inertia_correction(problem: ocp.Problem, intervals: int, curvature: float, a: Array, hl: Array):
+    """``(Z, Z^T hl Z, delta)``: the null-space basis, the reduced Hessian and the shift
+    of :func:`_newton_step` (``delta = 0`` when the reduced Hessian's smallest eigenvalue is
+    at least ``curvature * max |diag hl|``, else twice the shortfall)."""
+    scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
+    z = _null_space(a, problem, intervals)
+    reduced = z.T @ hl @ z
+    smallest = jnp.linalg.eigvalsh(reduced)[0]
+    floor = curvature * scale
+    return z, reduced, jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
+
+
 def _newton_step(problem: ocp.Problem, intervals: int, curvature: float, g: Array, c: Array, a: Array, hl: Array):
     """The SQP's Newton step ``d`` (over ``w``) and new multipliers, with ``W = hl + delta I``
     and ``delta`` the inertia correction computed exactly: with ``Z`` an orthonormal basis
@@ -420,12 +432,7 @@ def _newton_step(problem: ocp.Problem, intervals: int, curvature: float, g: Arra
     study pair 0 cycled at a violation of 2.2e-10 until its solve was refined).  Also returns
     the solve (for the second-order correction) and the Cholesky factor of ``A A^T`` (for
     the restoration)."""
-    scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(hl))), 1e-12)
-    z = _null_space(a, problem, intervals)
-    reduced = z.T @ hl @ z
-    smallest = jnp.linalg.eigvalsh(reduced)[0]
-    floor = curvature * scale
-    delta = jnp.where(smallest >= floor, 0.0, 2.0 * (floor - smallest))
+    z, reduced, delta = _inertia_correction(problem, intervals, curvature, a, hl)
     reduced_factor = cho_factor(reduced + delta * jnp.eye(reduced.shape[0], dtype=g.dtype))
     normal_factor = cho_factor(a @ a.T)
 
