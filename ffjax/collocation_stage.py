@@ -20,6 +20,13 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    seed 0: 200 SQP iterations at cost 0.82284334, violation 2.2e-10, curvature +1.9e-3,
    stationarity 4.2e-7, then 2.2e-7 after 200 more: the last digits stall, the point is
    IPOPT's 0.822843);
+   where the SQP point does not resolve the dynamics (its largest relative local error,
+   :func:`ffjax.mesh_refinement.mesh_error`, above ``mesh_tol``), the SQP again on
+   ``refine`` times as many intervals from the point's own interpolant: on a fast swing
+   the coarse optimum is an optimum of the discretization and a poor start for multiple
+   shooting (lemur4 study pair 0, seed 0: mesh error 9.9e-3 on 100 intervals, 3.9e-4 on
+   200; multiple shooting from the 100-interval point did not converge, from the
+   200-interval point it did);
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
@@ -36,6 +43,12 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    whose collocation point starts multiple shooting at max |r| 12.6 (continuity defects
    up to 13 in the theta1/theta3 swing), 39 trials of forward differences reached 0.92
    (926 s on the 2-core CPU), of central differences 1.3e-3 (1427 s).
+   Its RK4 steps (and the record's) are the solve's ``steps`` doubled until the replay
+   miss estimated on the collocation's motion (:func:`ffjax.mesh_refinement.rk4_miss`) is
+   within ``miss_fraction`` of ``check_tol``: the open-loop replay check compares the
+   extremal at ``steps`` with the torques replayed at ``2 steps`` (pair 0 from the
+   200-interval point: estimated 8.2e-5 at 400 steps, 5.6e-6 at 800, 3.5e-7 at 1,600;
+   the 400-step extremal missed by 2.9e-5).
 
 Pairs run one after another (each is a dense KKT system of a few thousand unknowns and a
 multiple-shooting system of about 1,600), every stage compiled once per system and options.
@@ -52,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffjax import collocation as co
+from ffjax import mesh_refinement as mr
 from ffjax import multiple_shooting as ms
 from ffjax import shooting
 from ffjax.ik import inverse_kinematics
@@ -86,6 +100,26 @@ class CollocationStage:
     # max |c| and relative stationarity are within these (module docstring).
     handoff_violation: float = 1e-8
     handoff_stationarity: float = 1e-5
+    # Mesh refinement (:mod:`ffjax.mesh_refinement`): an SQP point whose largest relative
+    # local error exceeds ``mesh_tol`` is solved again on ``refine`` times as many intervals,
+    # from its own interpolant, before multiple shooting (``refine = 1``: never).
+    mesh_tol: float = 1e-3
+    refine: int = 2
+    # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
+    # most ``max_step_doublings`` times, until the estimated replay miss
+    # (:func:`ffjax.mesh_refinement.rk4_miss`) is within ``miss_fraction`` of ``check_tol``.
+    max_step_doublings: int = 3
+    miss_fraction: float = 0.5
+
+    def __post_init__(self):
+        for name in ("refine", "max_step_doublings"):
+            value, least = getattr(self, name), 1 if name == "refine" else 0
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"CollocationStage.{name} must be an integer >= {least}, got {value!r}")
+        if not self.mesh_tol >= 0.0:
+            raise ValueError(f"CollocationStage.mesh_tol must be >= 0, got {self.mesh_tol!r}")
+        if not 0.0 < self.miss_fraction <= 1.0:
+            raise ValueError(f"CollocationStage.miss_fraction must be in (0, 1], got {self.miss_fraction!r}")
 
 
 def _near_kkt(stage: CollocationStage, res: co.CollocationResult) -> bool:
@@ -149,6 +183,76 @@ def _multiple_shooting(x0: Array, goal: Array, z0: Array, fractions: Array, stat
     return ms.solve_multiple_shooting(p, z0, stage.segments, static.config.steps, root, fractions)
 
 
+def _with_mesh(static, intervals: int | None = None, steps: int | None = None):
+    """``static`` with the collocation's ``intervals`` and the solve's RK4 ``steps`` replaced."""
+    config = static.config
+    stage = config.collocation_stage
+    if intervals is not None:
+        stage = dataclasses.replace(stage, collocation=dataclasses.replace(stage.collocation, intervals=intervals))
+    return dataclasses.replace(static, config=dataclasses.replace(
+        config, steps=config.steps if steps is None else steps, collocation_stage=stage))
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _mesh_error(x0: Array, goal: Array, w: Array, static, duration: Array) -> Array:
+    p = static.problem(x0, goal, duration=duration)
+    return jnp.max(mr.mesh_error(p, w, static.config.collocation_stage.collocation.intervals))
+
+
+@functools.partial(jax.jit, static_argnames=("static", "factor"))
+def _refined_unknowns(x0: Array, goal: Array, w: Array, static, duration: Array, factor: int) -> Array:
+    p = static.problem(x0, goal, duration=duration)
+    return mr.refined_unknowns(p, w, static.config.collocation_stage.collocation.intervals, factor)
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _rk4_misses(x0: Array, goal: Array, w: Array, static, duration: Array) -> Array:
+    """The estimated replay miss at the solve's ``steps`` times 1, 2, .. 2^max_step_doublings."""
+    p = static.problem(x0, goal, duration=duration)
+    stage = static.config.collocation_stage
+    return jnp.stack([mr.rk4_miss(p, w, stage.collocation.intervals, static.config.steps * 2**j)
+                      for j in range(stage.max_step_doublings + 1)])
+
+
+def _refine_mesh(static, x0, goal, collocated, d) -> tuple[tuple, object, float, int]:
+    """The SQP again on ``refine`` times as many intervals where the point's mesh error
+    exceeds ``mesh_tol`` (from its interpolant; kept where it goes on to multiple shooting).
+    Returns the ``_collocate`` output, the static options it was solved with, the coarse
+    point's mesh error and the SQP iterations spent."""
+    stage = static.config.collocation_stage
+    error = float(_mesh_error(x0, goal, collocated[0].w, static, d))
+    if stage.refine < 2 or not error > stage.mesh_tol:
+        return collocated, static, error, 0
+    fine = _with_mesh(static, intervals=stage.collocation.intervals * stage.refine)
+    w = _refined_unknowns(x0, goal, collocated[0].w, static, d, stage.refine)
+    trial = _collocate(x0, goal, w, fine, d)
+    res = trial[0]
+    log.info("collocation: mesh error %.2g > %.2g: on %d intervals %s, cost %.6g, violation %.2g, stationarity %.2g, "
+             "curvature %.3g, %d SQP iterations", error, stage.mesh_tol, fine.config.collocation_stage.collocation.intervals,
+             co.COLLOCATION_RESULTS.names[int(res.result)], float(res.cost), float(res.max_violation),
+             float(res.stationarity), float(res.curvature), int(res.iterations))
+    if not _near_kkt(stage, res):
+        log.warning("collocation: the refined mesh's SQP did not reach a KKT point: multiple shooting starts from the "
+                    "coarse mesh")
+        return collocated, static, error, int(res.iterations)
+    return trial, fine, error, int(res.iterations)
+
+
+def _shooting_steps(static, x0, goal, w, d) -> tuple[int, float]:
+    """The RK4 steps for multiple shooting and the record (``max_step_doublings``,
+    ``miss_fraction``) and the estimated replay miss at them."""
+    config = static.config
+    misses = np.asarray(_rk4_misses(x0, goal, w, static, d))
+    j = _first_within(misses, config.collocation_stage.miss_fraction * config.check_tol)
+    return config.steps * 2**j, float(misses[j])
+
+
+def _first_within(misses: np.ndarray, tol: float) -> int:
+    """The index of the first miss within ``tol``, else the last (the most steps allowed)."""
+    within = misses <= tol
+    return int(np.argmax(within)) if within.any() else misses.size - 1
+
+
 def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     """Restart the SQP from a saddle along its negative-curvature direction (``escapes``,
     ``escape_step``); a restart is kept when it ends at a point that goes on to multiple
@@ -172,9 +276,11 @@ def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
 
 def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.ndarray, duration: float) -> dict:
     """One pair through the stage: ``z`` (single-shooting unknowns ``[lam(t0), nu]``),
-    ``y_nodes`` (K, 2 n_x) and ``t_nodes`` (K + 1,) for the record, ``residual``,
-    ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus Levenberg-Marquardt) and
-    the collocation's own result, cost, relative curvature and saddle restarts."""
+    ``y_nodes`` (K, 2 n_x), ``t_nodes`` (K + 1,) and ``steps`` (RK4) for the record,
+    ``residual``, ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus
+    Levenberg-Marquardt) and the collocation's own result, cost, relative curvature, saddle
+    restarts, mesh error (of the first mesh) and intervals (of the mesh multiple shooting
+    started from)."""
     stage = static.config.collocation_stage
     d = jnp.asarray(duration, jnp.float64)
     theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
@@ -186,9 +292,14 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
              float(res.max_violation), float(res.stationarity), float(res.curvature), iterations)
     (res, z0, fractions), escapes, more = _escape_saddles(static, x0, goal, (res, z0, fractions), d)
     iterations += more
+    fine, error = static, np.nan
+    if _near_kkt(stage, res):
+        (res, z0, fractions), fine, error, more = _refine_mesh(static, x0, goal, (res, z0, fractions), d)
+        iterations += more
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
                collocation_violation=float(res.max_violation), collocation_stationarity=float(res.stationarity),
-               collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)])
+               collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)],
+               mesh_error=error, intervals=fine.config.collocation_stage.collocation.intervals)
     near = _near_kkt(stage, res)
     if near and int(res.result) != co.COLLOCATION_RESULTS.successful:
         log.info("collocation: %s, within the handoff tolerances: on to multiple shooting",
@@ -196,21 +307,27 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     if near and float(res.curvature) < -stage.saddle_tol:
         log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
                     "no local minimum", float(res.curvature), escapes)
-    root = None
+    root, steps = None, static.config.steps
     if near:
-        root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, static, d, exact=False)
+        steps, miss = _shooting_steps(fine, x0, goal, res.w, d)
+        # The solve's options with these steps (not the refined mesh's: multiple shooting
+        # does not depend on the mesh, so it compiles once per steps).
+        shoot = _with_mesh(static, steps=steps)
+        log.info("multiple shooting: %d RK4 steps (estimated replay miss %.2g), from %d intervals (first mesh error "
+                 "%.2g)", steps, miss, out["intervals"], error)
+        root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, shoot, d, exact=False)
         iterations += int(root.iterations)
         if int(root.result) != shooting.RESULTS.successful and bool(jnp.all(jnp.isfinite(root.z))):
-            root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), root.z, fractions, static, d, exact=True)
+            root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), root.z, fractions, shoot, d, exact=True)
             iterations += int(root.iterations)
         log.info("multiple shooting: %s, residual %.3g, %d iterations in all", shooting.RESULTS.names[int(root.result)],
                  float(root.residual), iterations)
     p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
     if root is None:
         nz = p.n_state + p.n_terminal
-        return dict(out, z=np.full(nz, np.nan), y_nodes=None, t_nodes=None, residual=np.nan,
+        return dict(out, z=np.full(nz, np.nan), y_nodes=None, t_nodes=None, steps=steps, residual=np.nan,
                     result=shooting.RESULTS.nonfinite, iterations=iterations)
     nodes, _ = ms.unknowns_to_nodes(p, root.z, stage.segments)
     return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, root.z, stage.segments)), y_nodes=np.asarray(nodes),
-                t_nodes=np.asarray(ms.node_times(p, stage.segments, fractions)), residual=float(root.residual),
-                result=int(root.result), iterations=iterations)
+                t_nodes=np.asarray(ms.node_times(p, stage.segments, fractions)), steps=steps,
+                residual=float(root.residual), result=int(root.result), iterations=iterations)

@@ -481,7 +481,8 @@ def _collocation_first(static: _Static) -> bool:
 
 def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:
     """The collocation stage for the lanes not ``ok``, one after another (in place); the
-    multiple-shooting nodes of the lanes it solves go to ``out["nodes"]`` for the record."""
+    multiple-shooting nodes of the lanes it solves (with their RK4 steps) go to
+    ``out["nodes"]`` for the record."""
     nodes = out.setdefault("nodes", {})
     for i in np.flatnonzero(~np.asarray(ok)):
         d = static.duration if dur is None else float(np.asarray(dur)[i])
@@ -489,7 +490,7 @@ def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) ->
         out["iterations"][i] += r["iterations"]
         if r["result"] == shooting.RESULTS.successful:
             out["z"][i], out["residual"][i], out["result"][i], out["path"][i] = r["z"], r["residual"], r["result"], 5
-            nodes[int(i)] = (r["y_nodes"], r["t_nodes"])
+            nodes[int(i)] = (r["y_nodes"], r["t_nodes"], r["steps"])
 
 
 def _continue_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:
@@ -569,9 +570,14 @@ def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_r
     config = static.config
     nodes = out.get("nodes", {})
     lanes = {}
-    for i, (y_nodes, t_nodes) in nodes.items():  # multiple-shooting lanes: segment by segment
+    for i, (y_nodes, t_nodes, steps) in nodes.items():  # multiple-shooting lanes: segment by segment, at their steps
         d = static.duration if dur is None else jnp.asarray(dur)[i]
-        lanes[i] = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), static, d)
+        lane_static = static if steps == config.steps else \
+            dataclasses.replace(static, config=dataclasses.replace(config, steps=steps))
+        lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), lane_static, d)
+        # The trajectory on the record's grid (every segment's samples at ``config.steps``
+        # are among those at a multiple of it).
+        lanes[i] = (*lane[:-1], jax.tree.map(lambda a, k=steps // config.steps: a[::k], lane[-1]))
     if len(lanes) == x0.shape[0]:  # no single-shooting lane (lemur4's single-shooting record compiles for minutes)
         record = jax.tree.map(lambda *one: jnp.stack(one), *(lanes[i] for i in range(x0.shape[0])))
     else:

@@ -10,6 +10,7 @@ import pytest
 
 from ffjax import collocation as co
 from ffjax import collocation_stage as cs
+from ffjax import mesh_refinement as mr
 from ffjax import multiple_shooting as ms
 from ffjax import shooting
 from ffjax import solution as fs
@@ -263,3 +264,71 @@ def test_handoff_of_an_sqp_stopped_short_of_its_tolerances():
         assert not cs._near_kkt(stage, point(stopped, float("nan"), 4.2e-7))
     assert not cs._near_kkt(stage, point(names.nonfinite, 0.0, 0.0))
     assert not cs._near_kkt(dataclasses.replace(stage, handoff_stationarity=0.0), point(names.max_steps_reached, 0.0, 1e-9))
+
+
+# The stage with its mesh refinement forced (``mesh_tol = 0``; the 20-interval point's own
+# mesh error is about 2e-7, under the default 1e-3).
+REFINING = dataclasses.replace(STATIC, config=dataclasses.replace(
+    CONFIG, collocation_stage=dataclasses.replace(CONFIG.collocation_stage, mesh_tol=0.0)))
+
+
+def test_mesh_refinement_resolves_the_dynamics(solved):
+    """Hermite-Simpson's local error is O(h^5) and its cost error O(h^4): the SQP on twice
+    the intervals, from the coarse point's interpolant, has a mesh error about 32 times
+    smaller (30.9 measured) and a cost nearer the extremal's; the interpolant keeps the
+    coarse nodes; multiple shooting from the refined point reaches the same extremal.  A
+    resolved point (the default ``mesh_tol``) is not refined."""
+    p, sol, res, graded = solved
+    d = jnp.asarray(4.0, jnp.float64)
+    same, static, error, iterations = cs._refine_mesh(STATIC, p.x0, p.goal, (res, *graded), d)
+    assert same[0] is res and static is STATIC and iterations == 0
+    assert error == pytest.approx(float(jnp.max(mr.mesh_error(p, res.w, INTERVALS))), rel=1e-12)
+    assert 0.0 < error <= CONFIG.collocation_stage.mesh_tol
+
+    (fine_res, z0, fractions), fine, error_again, iterations = cs._refine_mesh(REFINING, p.x0, p.goal,
+                                                                             (res, *graded), d)
+    n = 2 * INTERVALS
+    assert fine.config.collocation_stage.collocation.intervals == n and error_again == pytest.approx(error, rel=1e-12)
+    assert int(fine_res.result) == co.COLLOCATION_RESULTS.successful and iterations >= 1
+    assert float(jnp.max(jnp.abs(co.constraints(p, fine_res.w, n)))) <= 1e-10
+    assert 16.0 <= error / float(jnp.max(mr.mesh_error(p, fine_res.w, n))) <= 64.0
+    star = float(sol.cost_optimal)
+    assert abs(float(fine_res.cost) - star) <= abs(float(res.cost) - star) / 8.0
+
+    x, u, _ = co.unpack(p, res.w, INTERVALS)
+    for factor in (2, 3):
+        xg, ug, _ = co.unpack(p, mr.refined_unknowns(p, res.w, INTERVALS, factor), factor * INTERVALS)
+        np.testing.assert_array_equal(np.asarray(xg[::factor]), np.asarray(x))
+        np.testing.assert_array_equal(np.asarray(ug[::factor]), np.asarray(u))
+    with pytest.raises(ValueError, match="refinement factor"):
+        mr.refined_unknowns(p, res.w, INTERVALS, 0)
+
+    # Multiple shooting does not depend on the mesh: the solve's options (compiled once).
+    root = cs._multiple_shooting(p.x0, p.goal, z0, fractions, STATIC, d, exact=False)
+    assert int(root.result) == shooting.RESULTS.successful
+    z_star = jnp.asarray(sol.unknowns)
+    assert float(jnp.max(jnp.abs(ms.single_shooting_unknowns(p, root.z, SEGMENTS) - z_star))) \
+        <= 1e-7 * float(jnp.max(jnp.abs(z_star)))
+
+
+def test_shooting_steps_meet_the_replay_tolerance(solved):
+    """The estimated replay miss falls by about 16 a doubling of the RK4 steps (fourth
+    order; measured 16.0); the stage takes the fewest steps whose miss is within its share
+    of ``check_tol``, else the most it allows."""
+    p, _, res, _ = solved
+    d = jnp.asarray(4.0, jnp.float64)
+    misses = np.asarray(cs._rk4_misses(p.x0, p.goal, res.w, STATIC, d))
+    assert misses.shape == (CONFIG.collocation_stage.max_step_doublings + 1,)
+    assert np.all((misses[:-1] / misses[1:] >= 12.0) & (misses[:-1] / misses[1:] <= 20.0))
+    steps, miss = cs._shooting_steps(STATIC, p.x0, p.goal, res.w, d)
+    assert steps == STEPS and miss == misses[0] <= CONFIG.collocation_stage.miss_fraction * CONFIG.check_tol
+    assert cs._first_within(misses, 1.01 * misses[2]) == 2
+    assert cs._first_within(misses, 0.5 * misses[-1]) == misses.size - 1
+
+
+@pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
+                                          ("mesh_tol", -1e-3), ("mesh_tol", float("nan")), ("miss_fraction", 0.0),
+                                          ("miss_fraction", 1.5)])
+def test_stage_options_are_checked(field, value):
+    with pytest.raises(ValueError, match=f"CollocationStage.{field}"):
+        cs.CollocationStage(**{field: value})

@@ -1,0 +1,116 @@
+"""How well a Hermite-Simpson collocation solution resolves the dynamics, and its unknowns on a
+finer mesh: the collocation stage's test for refining its mesh before multiple shooting.
+
+The collocation enforces the dynamics at the nodes and midpoints only; on a fast swing its
+optimum is an optimum of the discretization, and its states and multipliers are a poor start
+for multiple shooting, which integrates the true necessary conditions.  The local error of
+interval ``k`` is measured against the dynamics themselves: the torques on the interval are
+the collocation's own interpolant (the quadratic through ``u_k``, ``um_k``, ``u_{k+1}``), the
+state is integrated from ``x_k`` over the interval by RK4 (``substeps`` steps) and compared
+with ``x_{k+1}``, each component relative to ``1 + max |x_i|`` over the mesh (Betts's scaling,
+Practical Methods for Optimal Control, 2nd ed., section 4.7).  The error of the
+Hermite-Simpson step is ``O(h^5)`` per interval, so halving ``h`` divides it by about 32.
+
+The RK4 steps of multiple shooting are chosen the same way, before it runs: the open-loop
+replay that decides ``converged`` (spec §2) compares the extremal integrated in ``steps``
+with the torques replayed at twice as many, so its miss is about the RK4 error at
+``steps``; :func:`rk4_miss` estimates it on the collocation's motion (its torque
+interpolant replayed from ``x0`` at two step sizes).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ffjax import collocation as co
+from ffjax import ocp
+from ffjax.integrate import rk4
+from ffjax.kinematics import end_effector_position, end_effector_velocity
+
+Array = jax.Array
+
+__all__ = ["mesh_error", "refined_unknowns", "rk4_miss"]
+
+
+def _torque_interpolant(u0: Array, um: Array, u1: Array, s):
+    """The quadratic through ``u0``, ``um``, ``u1`` at ``s = 0, 1/2, 1`` (fraction of the interval)."""
+    return (2 * (s - 0.5) * (s - 1.0)) * u0 + (-4 * s * (s - 1.0)) * um + (2 * s * (s - 0.5)) * u1
+
+
+def _interval_flow(problem: ocp.Problem, h, substeps: int):
+    """``flow(x_k, t_k, u_k, um_k, u_{k+1})``: the state at ``t_k + h`` from ``x_k`` under the
+    interval's torque interpolant, RK4 in ``substeps`` steps (none across a node, where the
+    interpolant has a kink)."""
+
+    def flow(xk, tk, u0, umk, u1):
+        def rhs(t, y):
+            return ocp.dynamics(problem, y, _torque_interpolant(u0, umk, u1, (t - tk) / h), t)
+
+        return rk4(rhs, xk, tk, tk + h, substeps)
+
+    return flow
+
+
+def mesh_error(problem: ocp.Problem, w: Array, intervals: int, substeps: int = 4) -> Array:
+    """Relative local error of each interval (N,): ``max_i |x_{k+1,i} - phi_k(x_k)_i| /
+    (1 + max_j |x_{j,i}|)`` with ``phi_k`` the dynamics under the interval's torque
+    interpolant, RK4 in ``substeps`` steps (its own error ``O((h / substeps)^4)``, far below
+    the collocation's at the meshes used)."""
+    x, u, um = co.unpack(problem, w, intervals)
+    h = problem.duration / intervals
+    t0 = jnp.arange(intervals) * h
+    end = jax.vmap(_interval_flow(problem, h, substeps))(x[:-1], t0, u[:-1], um, u[1:])
+    scale = 1.0 + jnp.max(jnp.abs(x), axis=0)
+    return jnp.max(jnp.abs(end - x[1:]) / scale, axis=1)
+
+
+def refined_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: int) -> Array:
+    """The unknowns ``w`` on ``factor`` times as many intervals: states from each interval's
+    Hermite cubic (through ``x_k``, ``x_{k+1}`` with slopes ``f_k``, ``f_{k+1}``, the
+    collocation's own state interpolant), torques from its quadratic, at the new nodes and
+    midpoints."""
+    if factor < 1:
+        raise ValueError(f"the refinement factor must be a positive integer, got {factor}")
+    x, u, um = co.unpack(problem, w, intervals)
+    h = problem.duration / intervals
+    tn = jnp.arange(intervals + 1) * h
+    f = jax.vmap(lambda xx, uu, tt: ocp.dynamics(problem, xx, uu, tt))(x, u, tn)
+    # Fractions of an old interval at the new nodes and midpoints inside it.
+    s = jnp.arange(2 * factor) / (2 * factor)
+
+    def inside(x0, x1, f0, f1, u0, umk, u1):
+        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+        h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+        xs = h00[:, None] * x0 + (h10 * h)[:, None] * f0 + h01[:, None] * x1 + (h11 * h)[:, None] * f1
+        return xs, jax.vmap(lambda ss: _torque_interpolant(u0, umk, u1, ss))(s)
+
+    xs, us = jax.vmap(inside)(x[:-1], x[1:], f[:-1], f[1:], u[:-1], um, u[1:])
+    xs, us = xs.reshape(-1, 2, x.shape[1]), us.reshape(-1, 2, u.shape[1])  # (N factor, node | midpoint, n)
+    x_new = jnp.concatenate([xs[:, 0], x[-1:]])
+    u_new = jnp.concatenate([us[:, 0], u[-1:]])
+    return co.pack(problem, x_new, u_new, us[:, 1])
+
+
+def rk4_miss(problem: ocp.Problem, w: Array, intervals: int, steps: int) -> Array:
+    """About the RK4 error at ``steps`` of the collocation's motion, at the end effector:
+    the torques (the interpolant of :func:`mesh_error`) replayed from ``x0`` in ``m`` and
+    ``2 m`` steps per interval, ``m = round(steps / intervals)`` (at least 1; steps stay
+    inside intervals: across a node's kink RK4 loses its order), ``max(|p_m - p_2m|,
+    |v_m - v_2m|)`` of the end-effector position and velocity at ``tf``, scaled by
+    ``(m N / steps)^4`` (RK4's order) where ``steps`` is no multiple of the ``N`` intervals."""
+    _, u, um = co.unpack(problem, w, intervals)
+    h = problem.duration / intervals
+    t0 = jnp.arange(intervals) * h
+    nq = problem.system.n_q
+    m = max(1, round(steps / intervals))
+
+    def end(substeps):
+        flow = _interval_flow(problem, h, substeps)
+        x, _ = jax.lax.scan(lambda xk, k: (flow(xk, t0[k], u[k], um[k], u[k + 1]), None), problem.x0,
+                            jnp.arange(intervals))
+        return (end_effector_position(problem.system, x[:nq]),
+                end_effector_velocity(problem.system, x[:nq], x[nq:]))
+
+    (p1, v1), (p2, v2) = end(m), end(2 * m)
+    return jnp.maximum(jnp.linalg.norm(p1 - p2), jnp.linalg.norm(v1 - v2)) * (m * intervals / steps) ** 4
