@@ -572,8 +572,7 @@ def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_r
     lanes = {}
     for i, (y_nodes, t_nodes, steps) in nodes.items():  # multiple-shooting lanes: segment by segment, at their steps
         d = static.duration if dur is None else jnp.asarray(dur)[i]
-        lane_static = static if steps == config.steps else \
-            dataclasses.replace(static, config=dataclasses.replace(config, steps=steps))
+        lane_static = dataclasses.replace(static, config=dataclasses.replace(config, steps=steps))  # equal at config.steps
         lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), lane_static, d)
         # The trajectory on the record's grid (every segment's samples at ``config.steps``
         # are among those at a multiple of it).
