@@ -44,7 +44,7 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    up to 13 in the theta1/theta3 swing), 39 trials of forward differences reached 0.92
    (926 s on the 2-core CPU), of central differences 1.3e-3 (1427 s).
    Its RK4 steps (and the record's) are the solve's ``steps`` doubled until the replay
-   miss estimated on the collocation's motion (:func:`ffjax.mesh_refinement.rk4_miss`) is
+   miss estimated on the collocation's motion (:func:`ffjax.mesh_refinement.rk4_misses`) is
    within ``miss_fraction`` of ``check_tol``: the open-loop replay check compares the
    extremal at ``steps`` with the torques replayed at ``2 steps`` (pair 0 from the
    200-interval point: estimated 8.2e-5 at 400 steps, 5.6e-6 at 800, 3.5e-7 at 1,600;
@@ -107,7 +107,7 @@ class CollocationStage:
     refine: int = 2
     # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
     # most ``max_step_doublings`` times, until the estimated replay miss
-    # (:func:`ffjax.mesh_refinement.rk4_miss`) is within ``miss_fraction`` of ``check_tol``.
+    # (:func:`ffjax.mesh_refinement.rk4_misses`) is within ``miss_fraction`` of ``check_tol``.
     max_step_doublings: int = 3
     miss_fraction: float = 0.5
 
@@ -183,8 +183,9 @@ def _multiple_shooting(x0: Array, goal: Array, z0: Array, fractions: Array, stat
     return ms.solve_multiple_shooting(p, z0, stage.segments, static.config.steps, root, fractions)
 
 
-def _with_mesh(static, intervals: int | None = None, steps: int | None = None):
-    """``static`` with the collocation's ``intervals`` and the solve's RK4 ``steps`` replaced."""
+def with_mesh(static, intervals: int | None = None, steps: int | None = None):
+    """``static`` with the collocation's ``intervals`` and the solve's RK4 ``steps`` replaced
+    (an equal ``static``, so the same compiled functions, where neither changes)."""
     config = static.config
     stage = config.collocation_stage
     if intervals is not None:
@@ -210,8 +211,7 @@ def _rk4_misses(x0: Array, goal: Array, w: Array, static, duration: Array) -> Ar
     """The estimated replay miss at the solve's ``steps`` times 1, 2, .. 2^max_step_doublings."""
     p = static.problem(x0, goal, duration=duration)
     stage = static.config.collocation_stage
-    return jnp.stack([mr.rk4_miss(p, w, stage.collocation.intervals, static.config.steps * 2**j)
-                      for j in range(stage.max_step_doublings + 1)])
+    return mr.rk4_misses(p, w, stage.collocation.intervals, static.config.steps, stage.max_step_doublings)
 
 
 def _refine_mesh(static, x0, goal, collocated, d) -> tuple[tuple, object, float, int]:
@@ -223,7 +223,7 @@ def _refine_mesh(static, x0, goal, collocated, d) -> tuple[tuple, object, float,
     error = float(_mesh_error(x0, goal, collocated[0].w, static, d))
     if stage.refine < 2 or not error > stage.mesh_tol:
         return collocated, static, error, 0
-    fine = _with_mesh(static, intervals=stage.collocation.intervals * stage.refine)
+    fine = with_mesh(static, intervals=stage.collocation.intervals * stage.refine)
     w = _refined_unknowns(x0, goal, collocated[0].w, static, d, stage.refine)
     trial = _collocate(x0, goal, w, fine, d)
     res = trial[0]
@@ -312,7 +312,7 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
         steps, miss = _shooting_steps(fine, x0, goal, res.w, d)
         # The solve's options with these steps (not the refined mesh's: multiple shooting
         # does not depend on the mesh, so it compiles once per steps).
-        shoot = _with_mesh(static, steps=steps)
+        shoot = with_mesh(static, steps=steps)
         log.info("multiple shooting: %d RK4 steps (estimated replay miss %.2g), from %d intervals (first mesh error "
                  "%.2g)", steps, miss, out["intervals"], error)
         root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, shoot, d, exact=False)

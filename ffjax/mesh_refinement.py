@@ -14,7 +14,7 @@ Hermite-Simpson step is ``O(h^5)`` per interval, so halving ``h`` divides it by 
 The RK4 steps of multiple shooting are chosen the same way, before it runs: the open-loop
 replay that decides ``converged`` (spec §2) compares the extremal integrated in ``steps``
 with the torques replayed at twice as many, so its miss is about the RK4 error at
-``steps``; :func:`rk4_miss` estimates it on the collocation's motion (its torque
+``steps``; :func:`rk4_misses` estimates it on the collocation's motion (its torque
 interpolant replayed from ``x0`` at two step sizes).
 """
 
@@ -27,10 +27,11 @@ from ffjax import collocation as co
 from ffjax import ocp
 from ffjax.integrate import rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
+from ffjax.openloop import hermite_weights
 
 Array = jax.Array
 
-__all__ = ["mesh_error", "refined_unknowns", "rk4_miss"]
+__all__ = ["mesh_error", "refined_unknowns", "rk4_misses"]
 
 
 def _torque_interpolant(u0: Array, um: Array, u1: Array, s):
@@ -80,8 +81,7 @@ def refined_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: int
     s = jnp.arange(2 * factor) / (2 * factor)
 
     def inside(x0, x1, f0, f1, u0, umk, u1):
-        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-        h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+        h00, h10, h01, h11 = hermite_weights(s)
         xs = h00[:, None] * x0 + (h10 * h)[:, None] * f0 + h01[:, None] * x1 + (h11 * h)[:, None] * f1
         return xs, jax.vmap(lambda ss: _torque_interpolant(u0, umk, u1, ss))(s)
 
@@ -92,13 +92,15 @@ def refined_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: int
     return co.pack(problem, x_new, u_new, us[:, 1])
 
 
-def rk4_miss(problem: ocp.Problem, w: Array, intervals: int, steps: int) -> Array:
-    """About the RK4 error at ``steps`` of the collocation's motion, at the end effector:
-    the torques (the interpolant of :func:`mesh_error`) replayed from ``x0`` in ``m`` and
-    ``2 m`` steps per interval, ``m = round(steps / intervals)`` (at least 1; steps stay
-    inside intervals: across a node's kink RK4 loses its order), ``max(|p_m - p_2m|,
-    |v_m - v_2m|)`` of the end-effector position and velocity at ``tf``, scaled by
-    ``(m N / steps)^4`` (RK4's order) where ``steps`` is no multiple of the ``N`` intervals."""
+def rk4_misses(problem: ocp.Problem, w: Array, intervals: int, steps: int, doublings: int) -> Array:
+    """About the RK4 error of the collocation's motion at the end effector at ``steps * 2^j``,
+    ``j = 0 .. doublings`` (``doublings + 1``,): the torques (the interpolant of
+    :func:`mesh_error`) replayed from ``x0`` in ``m 2^i`` steps per interval, ``i = 0 ..
+    doublings + 1``, ``m = round(steps / intervals)`` (at least 1; steps stay inside
+    intervals: across a node's kink RK4 loses its order), each miss ``max(|p - p'|, |v - v'|)``
+    of the end-effector position and velocity at ``tf`` between neighbouring step counts,
+    scaled by ``(m N / steps)^4`` (RK4's order) where ``steps`` is no multiple of the ``N``
+    intervals.  Each replay is run once."""
     _, u, um = co.unpack(problem, w, intervals)
     h = problem.duration / intervals
     t0 = jnp.arange(intervals) * h
@@ -109,8 +111,9 @@ def rk4_miss(problem: ocp.Problem, w: Array, intervals: int, steps: int) -> Arra
         flow = _interval_flow(problem, h, substeps)
         x, _ = jax.lax.scan(lambda xk, k: (flow(xk, t0[k], u[k], um[k], u[k + 1]), None), problem.x0,
                             jnp.arange(intervals))
-        return (end_effector_position(problem.system, x[:nq]),
-                end_effector_velocity(problem.system, x[:nq], x[nq:]))
+        return jnp.stack([end_effector_position(problem.system, x[:nq]),
+                          end_effector_velocity(problem.system, x[:nq], x[nq:])])
 
-    (p1, v1), (p2, v2) = end(m), end(2 * m)
-    return jnp.maximum(jnp.linalg.norm(p1 - p2), jnp.linalg.norm(v1 - v2)) * (m * intervals / steps) ** 4
+    ends = jnp.stack([end(m * 2**i) for i in range(doublings + 2)])  # (doublings + 2, 2, 3)
+    gaps = jnp.max(jnp.linalg.norm(ends[:-1] - ends[1:], axis=-1), axis=-1)
+    return gaps * (m * intervals / steps) ** 4

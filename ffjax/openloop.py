@@ -17,16 +17,18 @@ from ffjax.integrate import rk4
 Array = jax.Array
 
 
+def hermite_weights(s):
+    """The cubic Hermite basis ``(h00, h10, h01, h11)`` at the fraction ``s`` of an interval:
+    the value is ``h00 y0 + h10 h y0' + h01 y1 + h11 h y1'``."""
+    return 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+
+
 def hermite(t_nodes: Array, u: Array, udot: Array, t) -> Array:
     """Cubic Hermite interpolation of ``u`` (K, n) with slopes ``udot`` on the increasing
     grid ``t_nodes`` (K,), uniform or not (a graded multiple-shooting grid)."""
     k = jnp.clip(jnp.searchsorted(t_nodes, t, side="right") - 1, 0, t_nodes.shape[0] - 2)
     h = t_nodes[k + 1] - t_nodes[k]
-    s = (t - t_nodes[k]) / h
-    h00 = 2 * s**3 - 3 * s**2 + 1
-    h10 = s**3 - 2 * s**2 + s
-    h01 = -2 * s**3 + 3 * s**2
-    h11 = s**3 - s**2
+    h00, h10, h01, h11 = hermite_weights((t - t_nodes[k]) / h)
     return h00 * u[k] + h10 * h * udot[k] + h01 * u[k + 1] + h11 * h * udot[k + 1]
 
 

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffjax import ocp, openloop, shooting
-from ffjax.collocation_stage import CollocationStage, solve_by_collocation
+from ffjax.collocation_stage import CollocationStage, solve_by_collocation, with_mesh
 from ffjax.constant import Constant
 from ffjax.guess import linear_adjoint_guess
 from ffjax.ik import initial_state, inverse_kinematics
@@ -572,8 +572,7 @@ def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_r
     lanes = {}
     for i, (y_nodes, t_nodes, steps) in nodes.items():  # multiple-shooting lanes: segment by segment, at their steps
         d = static.duration if dur is None else jnp.asarray(dur)[i]
-        lane_static = dataclasses.replace(static, config=dataclasses.replace(config, steps=steps))  # equal at config.steps
-        lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), lane_static, d)
+        lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), with_mesh(static, steps=steps), d)
         # The trajectory on the record's grid (every segment's samples at ``config.steps``
         # are among those at a multiple of it).
         lanes[i] = (*lane[:-1], jax.tree.map(lambda a, k=steps // config.steps: a[::k], lane[-1]))
