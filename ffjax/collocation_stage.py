@@ -44,11 +44,14 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    up to 13 in the theta1/theta3 swing), 39 trials of forward differences reached 0.92
    (926 s on the 2-core CPU), of central differences 1.3e-3 (1427 s).
    Its RK4 steps (and the record's) are the solve's ``steps`` doubled until the replay
-   miss estimated on the collocation's motion (:func:`ffjax.mesh_refinement.rk4_misses`) is
-   within ``miss_fraction`` of ``check_tol``: the open-loop replay check compares the
-   extremal at ``steps`` with the torques replayed at ``2 steps`` (pair 0 from the
-   200-interval point: estimated 8.2e-5 at 400 steps, 5.6e-6 at 800, 3.5e-7 at 1,600;
-   the 400-step extremal missed by 2.9e-5).
+   miss estimated on the collocation's motion (:func:`ffjax.mesh_refinement.rk4_misses`,
+   uniform steps) is within ``miss_fraction`` of ``check_tol``: the open-loop replay check
+   compares the extremal at ``steps`` with the torques replayed at ``2 steps``.  Pair 0
+   from the 200-interval point: estimated 8.1e-5 at 400 steps, 5.0e-6 at 800, 3.1e-7 at
+   1,600, where the extremals missed by 2.9e-5 and 1.1e-7 (2.8x over); the paper case:
+   3.3e-7 at 400, where its extremal missed by 8.8e-7 (2.7x under).  So where the
+   converged extremal still misses the replay test, multiple shooting runs again at twice
+   the steps from it, within the same ``max_step_doublings``.
 
 Pairs run one after another (each is a dense KKT system of a few thousand unknowns and a
 multiple-shooting system of about 1,600), every stage compiled once per system and options.
@@ -107,7 +110,8 @@ class CollocationStage:
     refine: int = 2
     # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
     # most ``max_step_doublings`` times, until the estimated replay miss
-    # (:func:`ffjax.mesh_refinement.rk4_misses`) is within ``miss_fraction`` of ``check_tol``.
+    # (:func:`ffjax.mesh_refinement.rk4_misses`) is within ``miss_fraction`` of ``check_tol``,
+    # and again (within the same most) while the converged extremal's replay misses ``check_tol``.
     max_step_doublings: int = 3
     miss_fraction: float = 0.5
 
@@ -207,11 +211,12 @@ def _refined_unknowns(x0: Array, goal: Array, w: Array, static, duration: Array,
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
-def _rk4_misses(x0: Array, goal: Array, w: Array, static, duration: Array) -> Array:
-    """The estimated replay miss at the solve's ``steps`` times 1, 2, .. 2^max_step_doublings."""
+def _rk4_misses(x0: Array, goal: Array, w: Array, t_nodes: Array, static, duration: Array) -> Array:
+    """The replay miss estimated on the collocation's motion with segments ``t_nodes`` at
+    the solve's ``steps`` times 1, 2, .. 2^max_step_doublings."""
     p = static.problem(x0, goal, duration=duration)
     stage = static.config.collocation_stage
-    return mr.rk4_misses(p, w, stage.collocation.intervals, static.config.steps, stage.max_step_doublings)
+    return mr.rk4_misses(p, w, stage.collocation.intervals, t_nodes, static.config.steps, stage.max_step_doublings)
 
 
 def _refine_mesh(static, x0, goal, collocated, d) -> tuple[tuple, object, float, int]:
@@ -238,11 +243,12 @@ def _refine_mesh(static, x0, goal, collocated, d) -> tuple[tuple, object, float,
     return trial, fine, error, int(res.iterations)
 
 
-def _shooting_steps(static, x0, goal, w, d) -> tuple[int, float]:
+def _shooting_steps(static, x0, goal, w, t_nodes, d) -> tuple[int, float]:
     """The RK4 steps for multiple shooting and the record (``max_step_doublings``,
-    ``miss_fraction``) and the estimated replay miss at them."""
+    ``miss_fraction``; the miss estimated with segments ``t_nodes``) and the estimated
+    replay miss at them."""
     config = static.config
-    misses = np.asarray(_rk4_misses(x0, goal, w, static, d))
+    misses = np.asarray(_rk4_misses(x0, goal, w, t_nodes, static, d))
     j = _first_within(misses, config.collocation_stage.miss_fraction * config.check_tol)
     return config.steps * 2**j, float(misses[j])
 
@@ -274,7 +280,8 @@ def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     return collocated, stage.escapes, iterations
 
 
-def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.ndarray, duration: float) -> dict:
+def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.ndarray, duration: float,
+                         replay_miss=None) -> dict:
     """One pair through the stage: ``z`` (single-shooting unknowns ``[lam(t0), nu]``),
     ``y_nodes`` (K, 2 n_x), ``t_nodes`` (K + 1,) and ``steps`` (RK4) for the record,
     ``residual``, ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus
@@ -307,27 +314,66 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     if near and float(res.curvature) < -stage.saddle_tol:
         log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
                     "no local minimum", float(res.curvature), escapes)
+    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
+    t_nodes = ms.node_times(p, stage.segments, fractions)
     root, steps = None, static.config.steps
     if near:
-        steps, miss = _shooting_steps(fine, x0, goal, res.w, d)
-        # The solve's options with these steps (not the refined mesh's: multiple shooting
-        # does not depend on the mesh, so it compiles once per steps).
-        shoot = with_mesh(static, steps=steps)
+        # The miss estimated on uniform nodes, not on the graded ones: on the graded nodes
+        # the forward dynamics alone under-estimate the extremal's replay miss 8-16x (lemur4
+        # paper case and study pair 0; the costates' RK4 error is not in them), on uniform
+        # ones they are within 3x of it either way.
+        steps, miss = _shooting_steps(fine, x0, goal, res.w, ms.node_times(p, stage.segments), d)
         log.info("multiple shooting: %d RK4 steps (estimated replay miss %.2g), from %d intervals (first mesh error "
                  "%.2g)", steps, miss, out["intervals"], error)
-        root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, shoot, d, exact=False)
-        iterations += int(root.iterations)
-        if int(root.result) != shooting.RESULTS.successful and bool(jnp.all(jnp.isfinite(root.z))):
-            root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), root.z, fractions, shoot, d, exact=True)
-            iterations += int(root.iterations)
-        log.info("multiple shooting: %s, residual %.3g, %d iterations in all", shooting.RESULTS.names[int(root.result)],
-                 float(root.residual), iterations)
-    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
+        root, steps, more = _shoot_until_replayed(static, x0, goal, z0, fractions, t_nodes, steps, d, replay_miss)
+        iterations += more
     if root is None:
         nz = p.n_state + p.n_terminal
         return dict(out, z=np.full(nz, np.nan), y_nodes=None, t_nodes=None, steps=steps, residual=np.nan,
                     result=shooting.RESULTS.nonfinite, iterations=iterations)
     nodes, _ = ms.unknowns_to_nodes(p, root.z, stage.segments)
     return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, root.z, stage.segments)), y_nodes=np.asarray(nodes),
-                t_nodes=np.asarray(ms.node_times(p, stage.segments, fractions)), steps=steps,
-                residual=float(root.residual), result=int(root.result), iterations=iterations)
+                t_nodes=np.asarray(t_nodes), steps=steps, residual=float(root.residual), result=int(root.result),
+                iterations=iterations)
+
+
+def _shoot(static, x0, goal, z0, fractions, steps, d) -> tuple[object, int]:
+    """Multiple shooting at ``steps`` (central differences, then the exact Jacobian where
+    that has not converged); returns the root and its iterations.  The solve's options with
+    these steps, not the refined mesh's: multiple shooting does not depend on the mesh, so
+    it compiles once per steps."""
+    shoot = with_mesh(static, steps=steps)
+    root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, shoot, d, exact=False)
+    iterations = int(root.iterations)
+    if int(root.result) != shooting.RESULTS.successful and bool(jnp.all(jnp.isfinite(root.z))):
+        root = _multiple_shooting(jnp.asarray(x0), jnp.asarray(goal), root.z, fractions, shoot, d, exact=True)
+        iterations += int(root.iterations)
+    log.info("multiple shooting at %d steps: %s, residual %.3g, %d iterations", steps,
+             shooting.RESULTS.names[int(root.result)], float(root.residual), iterations)
+    return root, iterations
+
+
+def _shoot_until_replayed(static, x0, goal, z0, fractions, t_nodes, steps, d, replay_miss) -> tuple[object, int, int]:
+    """Multiple shooting at ``steps``; where it converges but its open-loop replay
+    (``replay_miss(y_nodes, t_nodes, static)``, the record's own check) misses by more than
+    ``check_tol``, again at twice the steps from its solution (a few Newton steps: the
+    extremals differ by the RK4 error), up to the stage's most steps.  A doubled solve that
+    does not converge leaves the last converged one (its replay miss on record).  Returns
+    the root, its steps and the iterations spent."""
+    config, stage = static.config, static.config.collocation_stage
+    most = config.steps * 2**stage.max_step_doublings
+    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
+    root, iterations = _shoot(static, x0, goal, z0, fractions, steps, d)
+    while replay_miss is not None and int(root.result) == shooting.RESULTS.successful and steps < most:
+        nodes, _ = ms.unknowns_to_nodes(p, root.z, stage.segments)
+        miss = replay_miss(nodes, t_nodes, with_mesh(static, steps=steps))
+        if miss <= config.check_tol:
+            break
+        log.info("multiple shooting: open-loop replay miss %.2g > %.2g at %d steps: again at %d from its extremal",
+                 miss, config.check_tol, steps, 2 * steps)
+        again, more = _shoot(static, x0, goal, root.z, fractions, 2 * steps, d)
+        iterations += more
+        if int(again.result) != shooting.RESULTS.successful:
+            break
+        root, steps = again, 2 * steps
+    return root, steps, iterations

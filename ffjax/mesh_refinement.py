@@ -14,14 +14,23 @@ Hermite-Simpson step is ``O(h^5)`` per interval, so halving ``h`` divides it by 
 The RK4 steps of multiple shooting are chosen the same way, before it runs: the open-loop
 replay that decides ``converged`` (spec §2) compares the extremal integrated in ``steps``
 with the torques replayed at twice as many, so its miss is about the RK4 error at
-``steps``; :func:`rk4_misses` estimates it on the collocation's motion (its torque
-interpolant replayed from ``x0`` at two step sizes).
+``steps``; :func:`rk4_misses` estimates it on the collocation's motion, replayed on the
+multiple-shooting nodes with the steps multiple shooting takes there.  Its torques are a
+twice continuously differentiable spline through the node torques (:func:`torque_spline`):
+RK4 steps across the slope jumps of the per-interval quadratics lose their order (planar2, 40 intervals, 100 uniform
+steps: 5.9e-6 against 5.5e-10 at 200).  On lemur4 study pair 0 (200 intervals, 40
+uniform segments) it estimates 3.1e-7 at 1,600 steps, where the converged extremal (on
+graded segments) missed by 1.1e-7 m / 9.0e-8 m/s; on the paper case (100 intervals) 3.3e-7
+at 400 steps, where it missed by 6.4e-7 m / 8.8e-7 m/s: within 3x either way.  On the
+graded nodes themselves the estimate is 8-16x under those misses (1.3e-8, 5.5e-8): the
+forward dynamics alone do not see the RK4 error of the costates, which steer the torques.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ffjax import collocation as co
 from ffjax import ocp
@@ -31,7 +40,7 @@ from ffjax.openloop import hermite_weights
 
 Array = jax.Array
 
-__all__ = ["mesh_error", "refined_unknowns", "rk4_misses"]
+__all__ = ["mesh_error", "refined_unknowns", "torque_spline", "rk4_misses"]
 
 
 def _torque_interpolant(u0: Array, um: Array, u1: Array, s):
@@ -92,28 +101,58 @@ def refined_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: int
     return co.pack(problem, x_new, u_new, us[:, 1])
 
 
-def rk4_misses(problem: ocp.Problem, w: Array, intervals: int, steps: int, doublings: int) -> Array:
-    """About the RK4 error of the collocation's motion at the end effector at ``steps * 2^j``,
-    ``j = 0 .. doublings`` (``doublings + 1``,): the torques (the interpolant of
-    :func:`mesh_error`) replayed from ``x0`` in ``m 2^i`` steps per interval, ``i = 0 ..
-    doublings + 1``, ``m = round(steps / intervals)`` (at least 1; steps stay inside
-    intervals: across a node's kink RK4 loses its order), each miss ``max(|p - p'|, |v - v'|)``
-    of the end-effector position and velocity at ``tf`` between neighbouring step counts,
-    scaled by ``(m N / steps)^4`` (RK4's order) where ``steps`` is no multiple of the ``N``
-    intervals.  Each replay is run once."""
-    _, u, um = co.unpack(problem, w, intervals)
-    h = problem.duration / intervals
-    t0 = jnp.arange(intervals) * h
-    nq = problem.system.n_q
-    m = max(1, round(steps / intervals))
+def torque_spline(problem: ocp.Problem, w: Array, intervals: int):
+    """``u(t)``: the not-a-knot cubic spline through the collocation's node torques, twice
+    continuously differentiable (RK4 steps across the slope jumps of the per-interval
+    quadratics lose their order).  The midpoint torques are left out: they sit off the
+    node torques' curve by about their own second differences (planar2 test pair: 2.7e-4
+    against 5.5e-4), and a spline through both wiggles at the period of two half
+    intervals, which RK4 at a few steps per interval resolves poorly (estimated miss 2.8e-7
+    at 100 steps on 20 intervals, 4.5e-10 at 200; through the nodes alone 9.0e-9 and
+    5.6e-10, fourth order)."""
+    _, y, _ = co.unpack(problem, w, intervals)
+    n = intervals  # spline pieces
+    dt = problem.duration / n
+    # Second derivatives M: M_{j-1} + 4 M_j + M_{j+1} = 6 (y_{j-1} - 2 y_j + y_{j+1}) / dt^2
+    # inside; a continuous third derivative at the second and the last but one knot.
+    a = np.zeros((n + 1, n + 1))
+    j = np.arange(1, n)
+    a[j, j - 1], a[j, j], a[j, j + 1] = 1.0, 4.0, 1.0
+    a[0, :3] = a[n, -3:] = (1.0, -2.0, 1.0)
+    rhs = jnp.zeros_like(y).at[1:-1].set(6.0 * (y[:-2] - 2.0 * y[1:-1] + y[2:]) / dt**2)
+    m = jnp.linalg.solve(jnp.asarray(a, y.dtype), rhs)
 
-    def end(substeps):
-        flow = _interval_flow(problem, h, substeps)
-        x, _ = jax.lax.scan(lambda xk, k: (flow(xk, t0[k], u[k], um[k], u[k + 1]), None), problem.x0,
-                            jnp.arange(intervals))
+    def torque(t):
+        k = jnp.clip(jnp.floor(t / dt).astype(int), 0, n - 1)
+        s, r = t - k * dt, (k + 1) * dt - t
+        return (m[k] * r**3 + m[k + 1] * s**3) / (6.0 * dt) + (y[k] / dt - m[k] * dt / 6.0) * r \
+            + (y[k + 1] / dt - m[k + 1] * dt / 6.0) * s
+
+    return torque
+
+
+def rk4_misses(problem: ocp.Problem, w: Array, intervals: int, node_times: Array, steps: int, doublings: int) -> Array:
+    """About the open-loop replay miss of multiple shooting on the nodes ``node_times``
+    (K + 1,) at ``steps * 2^j`` RK4 steps, ``j = 0 .. doublings`` (``doublings + 1``,): the
+    collocation's torques (:func:`torque_spline`) replayed from ``x0`` with ``steps 2^i / K``
+    steps on every segment, as multiple shooting integrates them (short steps on the short
+    segments of a graded grid), ``i = 0 .. doublings + 1``; each miss ``max(|p - p'|, |v -
+    v'|)`` of the end-effector position and velocity at ``tf`` between neighbouring step
+    counts.  Each replay is run once."""
+    segments = node_times.shape[0] - 1
+    if steps % segments:
+        raise ValueError(f"steps ({steps}) must be a multiple of the {segments} segments")
+    torque = torque_spline(problem, w, intervals)
+    nq = problem.system.n_q
+
+    def rhs(t, x):
+        return ocp.dynamics(problem, x, torque(t), t)
+
+    def end(per_segment):
+        x, _ = jax.lax.scan(lambda xk, k: (rk4(rhs, xk, node_times[k], node_times[k + 1], per_segment), None),
+                            problem.x0, jnp.arange(segments))
         return jnp.stack([end_effector_position(problem.system, x[:nq]),
                           end_effector_velocity(problem.system, x[:nq], x[nq:])])
 
-    ends = jnp.stack([end(m * 2**i) for i in range(doublings + 2)])  # (doublings + 2, 2, 3)
-    gaps = jnp.max(jnp.linalg.norm(ends[:-1] - ends[1:], axis=-1), axis=-1)
-    return gaps * (m * intervals / steps) ** 4
+    ends = jnp.stack([end(steps // segments * 2**i) for i in range(doublings + 2)])  # (doublings + 2, 2, 3)
+    return jnp.max(jnp.linalg.norm(ends[:-1] - ends[1:], axis=-1), axis=-1)

@@ -344,6 +344,13 @@ def _finalize_nodes(x0: Array, goal: Array, y_nodes: Array, t_nodes: Array, stat
     return extremal_record(p, y_nodes[0, p.n_state:], config.steps, config.check_refine, y_nodes, t_nodes)
 
 
+def _lane_record(static: _Static, x0, goal, y_nodes, t_nodes, duration=None):
+    """:func:`_finalize_nodes` with its arguments as the record passes them (one compilation
+    for the collocation stage's replay check and the record)."""
+    d = jnp.asarray(static.duration if duration is None else duration, jnp.float64)
+    return _finalize_nodes(jnp.asarray(x0), jnp.asarray(goal), jnp.asarray(y_nodes), jnp.asarray(t_nodes), static, d)
+
+
 # --- the entry point -------------------------------------------------------------------
 
 
@@ -486,7 +493,12 @@ def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) ->
     nodes = out.setdefault("nodes", {})
     for i in np.flatnonzero(~np.asarray(ok)):
         d = static.duration if dur is None else float(np.asarray(dur)[i])
-        r = solve_by_collocation(static, x0[i], starts[i], goals[i], d)
+
+        def replay_miss(y_nodes, t_nodes, shoot, i=i):  # the record's own check of the lane
+            lane = _lane_record(shoot, x0[i], goals[i], y_nodes, t_nodes, None if dur is None else dur[i])
+            return max(float(lane[3]), float(lane[4]))
+
+        r = solve_by_collocation(static, x0[i], starts[i], goals[i], d, replay_miss)
         out["iterations"][i] += r["iterations"]
         if r["result"] == shooting.RESULTS.successful:
             out["z"][i], out["residual"][i], out["result"][i], out["path"][i] = r["z"], r["residual"], r["result"], 5
@@ -526,8 +538,9 @@ def _from_torque_optimum(static: _Static, x0, starts, goals, dur) -> dict:
     z0 = _guess_along(jnp.asarray(x0), jnp.asarray(goals), traj.t, jnp.concatenate([traj.q, traj.qd], axis=-1), traj.u,
                       static, dur)
     root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
-    out = dict(first, z=np.array(root.z), residual=np.array(root.residual), result=np.array(root.result),
-               iterations=first["iterations"] + np.asarray(root.iterations))
+    # Not the torque optimum's multiple-shooting nodes: the record integrates this cost's ``z``.
+    out = dict({k: v for k, v in first.items() if k != "nodes"}, z=np.array(root.z), residual=np.array(root.residual),
+               result=np.array(root.result), iterations=first["iterations"] + np.asarray(root.iterations))
     ok = (out["result"] == shooting.RESULTS.successful) & (first["path"] >= 0)
     out["path"] = np.where(ok, 4, -1)
     _continue_failed(static, out, ok, x0, starts, goals, dur)
@@ -547,7 +560,8 @@ def _homotopy(static: _Static, paper: dict, x0, goals, goal_velocities, initial_
     if initial_velocities is not None:
         x_full[:, nq:] = initial_velocities
     gv_full = np.zeros_like(goals) if goal_velocities is None else goal_velocities
-    out = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in paper.items()}
+    # Not the paper problem's multiple-shooting nodes: the record integrates the homotopy's ``z``.
+    out = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in paper.items() if k != "nodes"}
     alive = (out["result"] == shooting.RESULTS.successful) & (out["path"] >= 0)
     stages = config.continuation_steps if (goal_velocities is not None or initial_velocities is not None) else 0
     for stage in range(stages + 1):
@@ -571,8 +585,8 @@ def _record(static: _Static, out: dict, x0, goals, goal_velocities, dur, paper_r
     nodes = out.get("nodes", {})
     lanes = {}
     for i, (y_nodes, t_nodes, steps) in nodes.items():  # multiple-shooting lanes: segment by segment, at their steps
-        d = static.duration if dur is None else jnp.asarray(dur)[i]
-        lane = _finalize_nodes(x0[i], goals[i], jnp.asarray(y_nodes), jnp.asarray(t_nodes), with_mesh(static, steps=steps), d)
+        lane = _lane_record(with_mesh(static, steps=steps), x0[i], goals[i], y_nodes, t_nodes,
+                            None if dur is None else np.asarray(dur)[i])
         # The trajectory on the record's grid (every segment's samples at ``config.steps``
         # are among those at a multiple of it).
         lanes[i] = (*lane[:-1], jax.tree.map(lambda a, k=steps // config.steps: a[::k], lane[-1]))

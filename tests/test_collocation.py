@@ -244,6 +244,18 @@ def test_solve_reaches_singular_straight_lines(solved):
     assert float(np.max(np.abs(np.asarray(traj.ee_velocity[:, -1])))) <= 1e-8
 
 
+def test_goal_velocity_from_a_collocation_lane_is_recorded_as_solved(solved):
+    """A pair solved by the collocation stage, then by the homotopy to a goal velocity: the
+    record is the homotopy's extremal, which ends at the goal with that velocity (it was
+    the rest-to-rest multiple-shooting solution, reported converged at 0 m/s)."""
+    v = np.array([[0.02, 0.0]])
+    sol = fs.solve(SYSTEM, SINGULAR[:1, :2], SINGULAR[:1, 2:], 4.0, solver=CONFIG, goal_velocity=v)
+    rec = sol.to_dicts()[0]
+    assert rec["converged"] and rec["path"] == "homotopy"
+    np.testing.assert_allclose(np.asarray(sol.trajectory.ee_position[0, -1]), SINGULAR[0, 2:], atol=1e-8)
+    np.testing.assert_allclose(np.asarray(sol.trajectory.ee_velocity[0, -1]), v[0], atol=1e-8)
+
+
 def test_handoff_of_an_sqp_stopped_short_of_its_tolerances():
     """Which SQP points go on to multiple shooting: a converged one; one stopped by the
     iteration cap or the line search within the handoff tolerances (lemur4 study pair 0
@@ -311,19 +323,67 @@ def test_mesh_refinement_resolves_the_dynamics(solved):
         <= 1e-7 * float(jnp.max(jnp.abs(z_star)))
 
 
+def test_torque_spline_reproduces_cubics(solved):
+    """The not-a-knot spline through the collocation's torques (nodes and midpoints) is
+    exact for cubic torques (and interpolates its samples)."""
+    p = solved[0]
+    x, _, _ = co.unpack(p, solved[2].w, INTERVALS)
+    h = 4.0 / INTERVALS
+    coef = jnp.array([[0.3, -0.2], [1.1, 0.4], [-0.5, 0.7], [0.08, -0.05]])
+
+    def cubic(t):
+        return coef[0] + t * (coef[1] + t * (coef[2] + t * coef[3]))
+
+    tn = jnp.arange(INTERVALS + 1) * h
+    w = co.pack(p, x, jax.vmap(cubic)(tn), jax.vmap(cubic)(tn[:-1] + h / 2))
+    torque = mr.torque_spline(p, w, INTERVALS)
+    t = jnp.linspace(0.0, 4.0, 397)
+    np.testing.assert_allclose(np.asarray(jax.vmap(torque)(t)), np.asarray(jax.vmap(cubic)(t)), rtol=0, atol=1e-12)
+
+
 def test_shooting_steps_meet_the_replay_tolerance(solved):
     """The estimated replay miss falls by about 16 a doubling of the RK4 steps (fourth
-    order; measured 16.0); the stage takes the fewest steps whose miss is within its share
+    order, on uniform and graded nodes: the spline is smooth, so steps may cross its
+    knots; measured 16.0); the stage takes the fewest steps whose miss is within its share
     of ``check_tol``, else the most it allows."""
-    p, _, res, _ = solved
+    p, _, res, (_, fractions) = solved
     d = jnp.asarray(4.0, jnp.float64)
-    misses = np.asarray(cs._rk4_misses(p.x0, p.goal, res.w, STATIC, d))
+    graded = np.asarray(mr.rk4_misses(p, res.w, INTERVALS, ms.node_times(p, SEGMENTS, fractions), STEPS, 2))
+    assert np.all((graded[:-1] / graded[1:] >= 12.0) & (graded[:-1] / graded[1:] <= 20.0))
+    t_nodes = ms.node_times(p, SEGMENTS)
+    misses = np.asarray(cs._rk4_misses(p.x0, p.goal, res.w, t_nodes, STATIC, d))
     assert misses.shape == (CONFIG.collocation_stage.max_step_doublings + 1,)
     assert np.all((misses[:-1] / misses[1:] >= 12.0) & (misses[:-1] / misses[1:] <= 20.0))
-    steps, miss = cs._shooting_steps(STATIC, p.x0, p.goal, res.w, d)
+    steps, miss = cs._shooting_steps(STATIC, p.x0, p.goal, res.w, t_nodes, d)
     assert steps == STEPS and miss == misses[0] <= CONFIG.collocation_stage.miss_fraction * CONFIG.check_tol
     assert cs._first_within(misses, 1.01 * misses[2]) == 2
     assert cs._first_within(misses, 0.5 * misses[-1]) == misses.size - 1
+    with pytest.raises(ValueError, match="multiple of the 10 segments"):
+        mr.rk4_misses(p, res.w, INTERVALS, t_nodes, STEPS + 1, 1)
+
+
+def test_replay_check_doubles_the_steps(solved):
+    """Where the multiple-shooting extremal misses the open-loop replay test, the stage
+    solves it again at twice the steps from its solution: here a replay that reports a
+    miss at the first steps (the real one after), so one doubling; the doubled extremal's
+    real replay miss falls by RK4's order.  With no replay check, one solve."""
+    p, _, res, (z_graded, fractions) = solved
+    d = jnp.asarray(4.0, jnp.float64)
+    t_nodes = ms.node_times(p, SEGMENTS, fractions)
+    calls = []
+
+    def replay_miss(y_nodes, t, shoot):
+        lane = fs._lane_record(shoot, p.x0, p.goal, y_nodes, t)
+        calls.append((shoot.config.steps, max(float(lane[3]), float(lane[4]))))
+        return 2.0 * CONFIG.check_tol if len(calls) == 1 else calls[-1][1]
+
+    root, steps, iterations = cs._shoot_until_replayed(STATIC, p.x0, p.goal, z_graded, fractions, t_nodes, STEPS, d,
+                                                       replay_miss)
+    assert int(root.result) == shooting.RESULTS.successful and float(root.residual) <= CONFIG.root.tol
+    assert steps == 2 * STEPS and [c[0] for c in calls] == [STEPS, 2 * STEPS] and iterations >= 2
+    assert calls[1][1] <= calls[0][1] / 8.0
+    once, steps_once, _ = cs._shoot_until_replayed(STATIC, p.x0, p.goal, z_graded, fractions, t_nodes, STEPS, d, None)
+    assert steps_once == STEPS and int(once.result) == shooting.RESULTS.successful
 
 
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
