@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 
 import jax
@@ -24,6 +22,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import results_file  # noqa: E402
 
 from ffjax import ocp  # noqa: E402
 from ffjax import solution as fs  # noqa: E402
@@ -74,13 +73,7 @@ def main():
                    scalar_us_per_pair_eval=ts, speedup=tp / ts)
         print(json.dumps(row), flush=True)
         rows.append(row)
-    res = dict(system=args.system, machine=platform.processor() or platform.machine(), cpus=os.cpu_count(),
-               jax=jax.__version__, backend=jax.default_backend(), devices=[str(d) for d in jax.devices()],
-               date=time.strftime("%Y-%m-%d"), rows=rows)
-    out = os.path.join(os.path.dirname(__file__), "results")
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, f"rhs_bench_{args.system}_{jax.default_backend()}.json"), "w") as fh:
-        json.dump(res, fh, indent=2)
+    results_file.write(f"rhs_bench_{args.system}", dict(system=args.system, rows=rows))
 
 
 if __name__ == "__main__":

@@ -14,11 +14,11 @@ Hermite-Simpson step is ``O(h^5)`` per interval, so halving ``h`` divides it by 
 The RK4 steps of multiple shooting are chosen the same way, before it runs: the open-loop
 replay that decides ``converged`` (spec §2) compares the extremal integrated in ``steps``
 with the torques replayed at twice as many, so its miss is about the RK4 error at
-``steps``; :func:`rk4_misses` estimates it on the collocation's motion, replayed on the
-multiple-shooting nodes with the steps multiple shooting takes there.  Its torques are a
-twice continuously differentiable spline through the node torques (:func:`torque_spline`):
-RK4 steps across the slope jumps of the per-interval quadratics lose their order (planar2, 40 intervals, 100 uniform
-steps: 5.9e-6 against 5.5e-10 at 200).  On lemur4 study pair 0 (200 intervals, 40
+``steps``; :func:`rk4_misses` estimates it on the collocation's motion, replayed segment
+by segment on given nodes (the stage passes uniform ones).  Its torques are a twice
+continuously differentiable spline through the node torques (:func:`torque_spline`): RK4
+steps across the slope jumps of the per-interval quadratics lose their order (planar2, 40
+intervals, 100 uniform steps: 5.9e-6 against 5.5e-10 at 200).  On lemur4 study pair 0 (200 intervals, 40
 uniform segments) it estimates 3.1e-7 at 1,600 steps, where the converged extremal (on
 graded segments) missed by 1.1e-7 m / 9.0e-8 m/s; on the paper case (100 intervals) 3.3e-7
 at 400 steps, where it missed by 6.4e-7 m / 8.8e-7 m/s: within 3x either way.  On the

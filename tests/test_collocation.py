@@ -324,8 +324,8 @@ def test_mesh_refinement_resolves_the_dynamics(solved):
 
 
 def test_torque_spline_reproduces_cubics(solved):
-    """The not-a-knot spline through the collocation's torques (nodes and midpoints) is
-    exact for cubic torques (and interpolates its samples)."""
+    """The not-a-knot spline through the collocation's node torques is exact for cubic
+    torques (so it interpolates them)."""
     p = solved[0]
     x, _, _ = co.unpack(p, solved[2].w, INTERVALS)
     h = 4.0 / INTERVALS
