@@ -174,7 +174,8 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
                 old = json.load(fh)
         except (OSError, json.JSONDecodeError) as err:
             raise ValueError(f"{out}: study.json is missing or corrupt ({err}); refusing to resume") from None
-        diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k != "chunk"}
+        # The pairs are identified by their digest, not by the file's path: a moved folder resumes.
+        diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k not in ("chunk", "pairs_file")}
         if diff:
             raise ValueError(f"{out} holds a different study (mismatch in {diff}); refusing to resume")
         done_rows = _read_results(res_path, cols)

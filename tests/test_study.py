@@ -7,6 +7,7 @@ worker's persistent compile cache (conftest), so only the first run of each devi
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -99,3 +100,19 @@ def test_two_cpu_devices_give_the_single_device_results(pairs_file, uninterrupte
         for key in ("cost_straight", "cost_optimal", "reduction"):
             if rb[key]:
                 assert float(ra[key]) == pytest.approx(float(rb[key]), rel=1e-10)
+
+
+def test_moved_study_resumes_and_other_pairs_are_refused(pairs_file, uninterrupted, tmp_path):
+    out, moved_pairs = tmp_path / "moved", tmp_path / "pairs.csv"
+    shutil.copytree(uninterrupted, out)
+    shutil.copy(pairs_file, moved_pairs)
+    resumed = subprocess.run(_cmd(moved_pairs, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
+    assert json.loads((out / "summary.json").read_text())["n_solved_this_run"] == 0
+    other = moved_pairs.read_text().replace("0.45", "0.46")
+    assert other != moved_pairs.read_text()
+    moved_pairs.write_text(other)
+    refused = subprocess.run(_cmd(moved_pairs, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
+    assert refused.returncode == 2 and "different study" in refused.stderr and "pairs_digest" in refused.stderr
+    assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
