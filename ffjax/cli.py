@@ -123,10 +123,9 @@ def cmd_solve(args) -> int:
 
         if args.time_weight is None:
             raise ValueError("--time free needs --time-weight W (the price of a second; W > 0)")
-        if args.goal_velocity is not None:
-            raise ValueError("--time free is for fixed goals: drop --goal-velocity")
+        # With --goal-velocity: the grasp point drifts at that velocity through --goal at --time-guess.
         sol = solve_free_time(system, args.start, args.goal, time_weight=args.time_weight, time_guess=args.time_guess,
-                              solver=config, cost=cost)
+                              solver=config, cost=cost, goal_velocity=args.goal_velocity)
     else:
         if args.time_weight is not None:
             raise ValueError("--time-weight goes with --time free")
@@ -136,6 +135,8 @@ def cmd_solve(args) -> int:
     if args.time == "free":
         out.update(time_free=True, time_weight=args.time_weight,
                    total_objective=None if rec["objective"] is None else rec["objective"] + args.time_weight * rec["time"])
+        if args.goal_velocity is not None:  # where the drifting grasp point is met
+            out["capture_point"] = [g + v * (rec["time"] - args.time_guess) for g, v in zip(args.goal, args.goal_velocity)]
     out["wall_s"] = time.perf_counter() - t
     _print_json(out) if args.json else print(_human(out))
     return 0
@@ -216,7 +217,9 @@ def main(argv=None) -> int:
     p.add_argument("--time-guess", type=float, default=4.0, help="free time: the first guess of T (s)")
     p.add_argument("--cost", default="torque", choices=sorted(BUILTIN),
                    help="running cost (ffjax.costs.BUILTIN; 'torque' is the paper's)")
-    p.add_argument("--goal-velocity", type=float, nargs="+", default=None, help="final end-effector velocity (m/s)")
+    p.add_argument("--goal-velocity", type=float, nargs="+", default=None,
+                   help="final end-effector velocity (m/s), the grasp point's; with --time free the grasp point drifts "
+                        "at it through --goal at --time-guess")
     p.add_argument("--steps", type=int, default=None, help="RK4 steps of the extremal (default 200 planar, 400 spatial)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)

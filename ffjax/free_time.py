@@ -3,9 +3,12 @@ leaves to Rybus 2016).
 
 The cost gets a price per second, ``J = int (L + w) dt`` with ``w > 0`` (without it a
 torque-type cost falls for ever as ``T`` grows: the problem has no optimum).  The
-necessary conditions add one unknown, ``T``, and one condition: with fixed goals and an
-autonomous problem, ``H(tf) = L + w + lam^T g = 0`` at the final time.  The shooting
-unknowns become ``z = [lam(t0), nu, T]``.
+necessary conditions add one unknown, ``T``, and one condition: with fixed goals,
+``H(tf) = L + w + lam^T g = 0`` at the final time.  For the capture of a moving target
+(:mod:`ffjax.target`: the grasp point's position and velocity at ``tf`` are the goals)
+the terminal function depends on ``tf`` explicitly and the condition is
+``H(tf) + nu^T d psi / d tf = 0``, that derivative by autodiff.  The shooting unknowns
+become ``z = [lam(t0), nu, T]``.
 
 :func:`solve_free_time` solves them as fixed-time solves nested in a secant iteration on
 ``T`` (robust, one compilation).
@@ -13,6 +16,7 @@ unknowns become ``z = [lam(t0), nu, T]``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -23,35 +27,70 @@ from ffjax import ocp, shooting
 from ffjax import solution as fs
 from ffjax.constant import Constant
 from ffjax.system import System
+from ffjax.target import LinearTarget
+from ffjax.target import state as target_state
 
 Array = jax.Array
 
 
-def end_conditions(problem: ocp.Problem, y_f: Array, nu: Array, tf, time_weight: float) -> Array:
-    """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu; H(tf) + w]`` from the final ``y = [x, lam]``."""
+def _terminal_at(problem: ocp.Problem, x: Array, t, target) -> Array:
+    """``psi(x, t)`` with the goals where the target is at ``t``."""
+    goal, goal_velocity = target_state(target, t)
+    return ocp.terminal_function(dataclasses.replace(problem, goal=goal, goal_velocity=goal_velocity), x)
+
+
+def end_conditions(problem: ocp.Problem, y_f: Array, nu: Array, tf, time_weight: float, target=None) -> Array:
+    """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu; H(tf) + w (+ nu^T d psi/d tf)]`` from the
+    final ``y = [x, lam]``; with a ``target`` the problem's goals are its state at ``tf``."""
     nx = problem.n_state
     x_f, lam_f = y_f[:nx], y_f[nx:]
     u = ocp.optimal_control(problem, x_f, lam_f, tf)
     h = ocp.hamiltonian(problem, x_f, u, lam_f, tf) + time_weight
+    if target is not None:
+        h = h + jnp.dot(nu, jax.jacfwd(lambda t: _terminal_at(problem, x_f, t, target))(jnp.asarray(tf, x_f.dtype)))
     return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu), h[None]])
 
 
 @functools.partial(jax.jit, static_argnames=("static", "time_weight"))
-def _conditions(x0: Array, goals: Array, z: Array, durations: Array, static: fs._Static, time_weight: float) -> Array:
-    """The free-time end conditions (``end_conditions``) at ``z = [lam0, nu]`` and ``T``, per pair."""
+def _conditions(x0: Array, goals: Array, z: Array, durations: Array, static: fs._Static, time_weight: float,
+                targets=None) -> Array:
+    """The free-time end conditions (``end_conditions``) at ``z = [lam0, nu]`` and ``T``, per
+    pair (with ``targets``, one per pair, the goals are theirs at ``T``)."""
     config = static.config
 
-    def one(x, g, zz, tf):
-        p = static.problem(x, g, duration=tf)
+    def one(x, g, zz, tf, target):
+        gv = None
+        if target is not None:
+            g, gv = target_state(target, tf)
+        p = static.problem(x, g, gv, duration=tf)
         y_f = shooting.integrate_extremal(p, zz[: p.n_state], config.steps)
-        return end_conditions(p, y_f, zz[p.n_state :], tf, time_weight)
+        return end_conditions(p, y_f, zz[p.n_state :], tf, time_weight, target)
 
-    return fs._over_batch(one, x0, goals, z, durations)
+    return fs._over_batch(one, x0, goals, z, durations, targets)
 
 
-def solve_free_time(system: System, start, goal, *, time_weight: float, time_guess: float = 4.0, bounds=None,
+@jax.jit
+def _target_states(targets, t: Array) -> tuple[Array, Array]:
+    return jax.vmap(target_state)(targets, t)
+
+
+def _per_pair_targets(target, b: int, n_task: int):
+    """The target with a leading pair axis on every leaf: a shared one (its position
+    (n_task,)) is repeated, a per-pair one (position (b, n_task), every leaf batched) kept."""
+    shape = jax.eval_shape(target.position, 0.0).shape
+    if shape == (n_task,):
+        return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float64), (b,) + jnp.shape(a)), target)
+    if shape == (b, n_task):
+        bad = [jnp.shape(a) for a in jax.tree.leaves(target) if jnp.ndim(a) == 0 or jnp.shape(a)[0] != b]
+        if bad:
+            raise ValueError(f"a per-pair target needs a leading axis of {b} on every field, got shapes {bad}")
+        return jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), target)
+    raise ValueError(f"the target's position must have shape ({n_task},) or ({b}, {n_task}), got {shape}")
+
+
+def solve_free_time(system: System, start, goal=None, *, time_weight: float, time_guess: float = 4.0, bounds=None,
                     solver: fs.SingleShooting = fs.SingleShooting(), cost=ocp.torque_norm,
-                    max_time_iterations: int = 12) -> fs.Solution:
+                    max_time_iterations: int = 12, goal_velocity=None, target=None) -> fs.Solution:
     """Optimal transfer with the time of motion free, cost ``int (L + time_weight) dt``.
 
     ``T`` is found by the secant method on ``g(T) = H(tf) + w`` where every evaluation is a
@@ -64,41 +103,70 @@ def solve_free_time(system: System, start, goal, *, time_weight: float, time_gue
     the solver tolerance; the reported ``residual`` is the largest violation of *all* the
     conditions at the final ``(lam0, nu, T)``, ``H(tf) + w`` included.
 
+    Capture of a moving target: ``target`` (:mod:`ffjax.target`, one for all pairs or one
+    per pair) instead of ``goal``; the end-effector meets the grasp point's position and
+    velocity at the free ``T``, and ``g(T)`` gets ``nu^T d psi / d tf``.  ``goal_velocity``
+    with ``goal`` is the grasp point drifting at that constant velocity through ``goal`` at
+    ``time_guess`` (:class:`~ffjax.target.LinearTarget`).
+
     Starts from the fixed-time optimum at ``time_guess`` (:func:`ffjax.solve`, which also
-    gives ``cost_straight`` at that time).  ``bounds``: (T_min, T_max), default
-    (time_guess / 4, 4 time_guess); a pair whose ``T`` would leave them is not converged.
-    The returned :class:`~ffjax.solution.Solution` has the optimal time in ``duration``
-    and ``objective = int L dt`` (add ``time_weight * duration`` for ``J``)."""
+    gives ``cost_straight`` at that time for fixed goals).  ``bounds``: (T_min, T_max),
+    default (time_guess / 4, 4 time_guess); a pair whose ``T`` would leave them is not
+    converged.  The returned :class:`~ffjax.solution.Solution` has the optimal time in
+    ``duration`` and ``objective = int L dt`` (add ``time_weight * duration`` for ``J``)."""
     if not (np.isfinite(time_weight) and time_weight > 0):
         raise ValueError(f"time_weight must be > 0 (with w = 0 the time of motion has no optimum), got {time_weight}")
     lo, hi = (0.25 * time_guess, 4.0 * time_guess) if bounds is None else (float(bounds[0]), float(bounds[1]))
     if not (0.0 < lo < time_guess < hi):
         raise ValueError(f"bounds must satisfy 0 < T_min < time_guess < T_max, got {(lo, hi)} and {time_guess}")
+    if (goal is None) == (target is None):
+        raise ValueError("give exactly one of goal (a fixed or drifting grasp point) or target (ffjax.target)")
+    if target is not None and goal_velocity is not None:
+        raise ValueError("goal_velocity goes with goal; a target has its own velocity")
     starts = np.atleast_2d(np.asarray(start, dtype=np.float64))
-    goals = np.atleast_2d(np.asarray(goal, dtype=np.float64))
     single = np.asarray(start).ndim == 1
     b = starts.shape[0]
-    fixed = fs.solve(system, starts, goals, time_guess, solver=solver, cost=cost)
-    x0 = jnp.asarray(fs.validate_pairs(system, starts, goals, time_guess))
-    go = jnp.asarray(goals)
+    if goal is not None:
+        goals = np.broadcast_to(np.atleast_2d(np.asarray(goal, dtype=np.float64)), starts.shape)
+        if goal_velocity is not None:
+            gv = np.broadcast_to(np.asarray(goal_velocity, dtype=np.float64), starts.shape)
+            target = LinearTarget(jnp.asarray(goals - gv * time_guess), jnp.asarray(gv))
+    targets = None if target is None else _per_pair_targets(target, b, system.n_task)
+
+    def goals_at(t):
+        if targets is None:
+            return goals, None
+        g, v = _target_states(targets, jnp.asarray(np.broadcast_to(t, (b,)), jnp.float64))
+        return np.asarray(g), np.asarray(v)
+
+    goals0, gv0 = goals_at(time_guess)
+    fixed = fs.solve(system, starts, goals0, time_guess, solver=solver, cost=cost, goal_velocity=gv0)
+    x0 = jnp.asarray(fs.validate_pairs(system, starts, goals0, time_guess))
     static = fs._Static(Constant(system), float(time_guess), cost, None, solver)
     w = float(time_weight)
+
+    def conditions(z, t):
+        g, _ = goals_at(t)
+        return np.asarray(_conditions(x0, jnp.asarray(g), jnp.asarray(z), jnp.asarray(t), static, w, targets))
+
     alive = np.asarray(fixed.converged).copy()
     z = np.asarray(fixed.unknowns).copy()
     iterations = np.asarray(fixed.iterations).copy()
     t_prev = np.full(b, float(time_guess))
-    g_prev = np.asarray(_conditions(x0, go, jnp.asarray(z), jnp.asarray(t_prev), static, w))[:, -1]
+    g_prev = conditions(z, t_prev)[:, -1]
     c0 = np.asarray(fixed.objective)
     t_now = np.clip((3.0 * np.maximum(c0, 1e-300) * t_prev**3 / w) ** 0.25, lo, hi)
     t_now = np.where(np.isfinite(t_now), t_now, t_prev)
     g_now = g_prev
     for _ in range(max_time_iterations):
-        root = fs._shoot(x0, go, jnp.asarray(z), static, None, jnp.asarray(t_now))
+        g, v = goals_at(t_now)
+        root = fs._shoot(x0, jnp.asarray(g), jnp.asarray(z), static, None if v is None else jnp.asarray(v),
+                         jnp.asarray(t_now))
         good = np.asarray(root.result) == shooting.RESULTS.successful
         iterations += np.where(alive, np.asarray(root.iterations), 0)
         alive &= good
         z = np.where(alive[:, None], np.asarray(root.z), z)
-        g_now = np.asarray(_conditions(x0, go, jnp.asarray(z), jnp.asarray(t_now), static, w))[:, -1]
+        g_now = conditions(z, t_now)[:, -1]
         if np.all(~alive | (np.abs(g_now) <= solver.root.tol)):
             break
         slope = (g_now - g_prev) / np.where(t_now != t_prev, t_now - t_prev, np.inf)
@@ -107,7 +175,7 @@ def solve_free_time(system: System, start, goal, *, time_weight: float, time_gue
         # Secant step, at most half the current time either way, then inside the bounds.
         t_now = np.where(alive & (np.abs(g_now) > solver.root.tol),
                          np.clip(t_now + np.clip(step, -0.5 * t_now, 0.5 * t_now), lo, hi), t_now)
-    r = np.asarray(_conditions(x0, go, jnp.asarray(z), jnp.asarray(t_now), static, w))
+    r = conditions(z, t_now)
     residual = np.max(np.abs(r), axis=1)
     inside = (t_now > lo) & (t_now < hi)
     result = np.where(~alive, shooting.RESULTS.nonfinite,
@@ -116,5 +184,7 @@ def solve_free_time(system: System, start, goal, *, time_weight: float, time_gue
     out = dict(z=z, residual=np.where(np.isfinite(residual), residual, np.inf), result=result, iterations=iterations,
                path=np.where(alive, np.asarray(fixed.path), -1), singular=np.asarray(fixed.reference_singular),
                cost_straight=fixed.cost_straight, peak_straight=fixed.peak_torque_straight)
-    sol = fs._record(static, out, x0, go, None, jnp.asarray(t_now), paper_reference=False)
+    g, v = goals_at(t_now)
+    sol = fs._record(static, out, x0, jnp.asarray(g), None if v is None else jnp.asarray(v), jnp.asarray(t_now),
+                     paper_reference=False)
     return jax.tree.map(lambda a: a[0], sol) if single else sol

@@ -9,7 +9,7 @@
 # %% [markdown]
 # # Free final time, non-zero momentum, thrusters and a moving target
 #
-# Three extensions the paper's authors name:
+# Extensions the paper's authors name:
 #
 # 1. **Free final time** (Rybus 2016): the cost $\int (L + w)\,dt$ with a price $w$ per
 #    second; the extra unknown $T$ comes with the condition $H(t_f) = 0$.  Checked here
@@ -19,6 +19,8 @@
 #    the solution equals the initial momentum plus the integral of the inputs (eq 5-6).
 # 3. **Capture of a moving target**: the end-effector must end with the grasp point's
 #    velocity.
+# 4. **When to capture**: the time free and the grasp point on a tumbling body; the
+#    end-effector meets it where it is at the optimal time.
 #
 # `FFJAX_NOTEBOOK_QUICK=1` (the test suite) uses one time weight and a short scan.
 
@@ -127,3 +129,33 @@ rec = capture.to_dicts()[0]
 print({k: rec[k] for k in ("converged", "path", "residual", "cost_optimal", "openloop_velocity_error")})
 print("final end-effector velocity:", np.asarray(capture.trajectory.ee_velocity[-1]))
 assert rec["converged"]
+
+# %% [markdown]
+# ## 4. When to capture a tumbling target
+# The grasp point sits 0.1 m from the centre of a target body turning at 0.1 rad/s.  With
+# the time free (price $w$ per second) the end-effector meets it where it is at the optimal
+# $T^*$, with its velocity; the condition on $T$ is $H(t_f) + \nu^T \partial\psi/\partial t_f = 0$,
+# the derivative of the terminal function in $t_f$ by autodiff (`ffjax.target`).
+
+# %%
+from ffjax.target import RotatingTarget, state  # noqa: E402
+
+tumbling = RotatingTarget(center=np.array([0.9, 0.6]), offset=np.array([-0.1, 0.0]), rate=np.array(0.1))
+meet = solve_free_time(system, start, target=tumbling, time_weight=1e-2, time_guess=4.0, solver=solver)
+rec = meet.to_dicts()[0]
+print({k: rec[k] for k in ("converged", "residual", "iterations", "time", "objective", "openloop_position_error")})
+assert rec["converged"]
+t_star = float(meet.duration)
+arc = np.array([np.asarray(state(tumbling, t)[0]) for t in np.linspace(0.0, 1.5 * t_star, 60)])
+grasp, grasp_v = (np.asarray(a) for a in state(tumbling, t_star))
+print("grasp point at T*:", grasp, "its velocity:", grasp_v, "end-effector:", np.asarray(meet.trajectory.ee_velocity[-1]))
+
+fig, ax = plt.subplots(figsize=(5, 4))
+ax.plot(meet.trajectory.ee_position[:, 0], meet.trajectory.ee_position[:, 1], label="end-effector")
+ax.plot(arc[:, 0], arc[:, 1], "k:", label="grasp point, 0 to 1.5 T*")
+ax.plot(*grasp, "ro", label=f"capture at T* = {t_star:.3f} s")
+ax.axis("equal")
+ax.legend()
+ax.set_title("capture of a tumbling target [m]")
+fig.tight_layout()
+fig.savefig(os.path.join(OUT, "03_tumbling_capture.png"), dpi=120)

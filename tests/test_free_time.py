@@ -1,4 +1,5 @@
-"""Free final time: T as an unknown with H(tf) = 0, checked against a scan over fixed T."""
+"""Free final time: T as an unknown with H(tf) = 0 (H(tf) + nu^T d psi/d tf = 0 for a moving
+target), checked against scans over fixed T."""
 
 import numpy as np
 import pytest
@@ -6,6 +7,7 @@ import pytest
 from ffjax import solution as fs
 from ffjax.free_time import solve_free_time
 from ffjax.system import planar2
+from ffjax.target import LinearTarget
 
 # Module fixtures compile once: keep this file on one pytest-xdist worker.
 pytestmark = pytest.mark.xdist_group("free_time")
@@ -45,8 +47,43 @@ def test_free_time_is_the_minimum_of_a_fixed_time_scan(free):
     assert float(scan.cost_optimal[2]) == pytest.approx(float(free.cost_optimal), rel=1e-7)
 
 
+# A grasp point drifting at 3.2 cm/s, at [0.8, 0.6] at t = 4 s.
+DRIFT = np.array([-0.03, 0.01])
+TARGET = LinearTarget(GOAL - 4.0 * DRIFT, DRIFT)
+
+
+@pytest.fixture(scope="module")
+def capture():
+    return solve_free_time(SYSTEM, START, target=TARGET, time_weight=WEIGHT, time_guess=4.0, solver=CONFIG)
+
+
+def test_moving_target_capture_time_is_the_minimum_of_a_fixed_time_scan(capture):
+    r = capture.to_dicts()[0]
+    assert r["converged"], r
+    assert r["residual"] <= 1e-9  # includes H(tf) + w + nu^T d psi/d tf = 0
+    # The replay meets the grasp point where it is at T*, with its velocity.
+    assert r["openloop_position_error"] <= 1e-6 and r["openloop_velocity_error"] <= 1e-6
+    t_star = float(capture.duration)
+    # Each fixed T meets the grasp point where it is then.  Through +-1 % the parabola's
+    # vertex is 7e-5 from T*; without nu^T d psi/d tf the condition gives a T 2.4 % longer.
+    grid = t_star * np.array([0.99, 1.0, 1.01])
+    scan = fs.solve(SYSTEM, np.tile(START, (3, 1)), TARGET.origin + grid[:, None] * DRIFT, grid, solver=CONFIG,
+                    goal_velocity=np.tile(DRIFT, (3, 1)))
+    assert np.all(np.asarray(scan.converged))
+    j = np.asarray(scan.objective) + WEIGHT * grid
+    a, b, _ = np.polyfit(grid, j, 2)
+    assert a > 0 and -b / (2 * a) == pytest.approx(t_star, rel=5e-4)
+    assert float(scan.objective[1]) == pytest.approx(float(capture.objective), rel=1e-7)
+
+
 def test_free_time_rejects_bad_input():
     with pytest.raises(ValueError, match="time_weight must be > 0"):
         solve_free_time(SYSTEM, START, GOAL, time_weight=0.0)
     with pytest.raises(ValueError, match="bounds must satisfy"):
         solve_free_time(SYSTEM, START, GOAL, time_weight=1e-2, time_guess=4.0, bounds=(5.0, 8.0))
+    with pytest.raises(ValueError, match="exactly one of goal"):
+        solve_free_time(SYSTEM, START, GOAL, target=TARGET, time_weight=1e-2)
+    with pytest.raises(ValueError, match="goal_velocity goes with goal"):
+        solve_free_time(SYSTEM, START, target=TARGET, goal_velocity=DRIFT, time_weight=1e-2)
+    with pytest.raises(ValueError, match="position must have shape"):
+        solve_free_time(SYSTEM, START, target=LinearTarget(np.zeros(3), np.zeros(3)), time_weight=1e-2)
