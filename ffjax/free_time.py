@@ -170,7 +170,7 @@ def solve_free_time(system: System, start, goal=None, *, time_weight: float, tim
         if np.all(~alive | (np.abs(g_now) <= solver.root.tol)):
             break
         slope = (g_now - g_prev) / np.where(t_now != t_prev, t_now - t_prev, np.inf)
-        step = np.where((slope != 0) & np.isfinite(slope), -g_now / slope, 0.0)
+        step = np.divide(-g_now, slope, out=np.zeros_like(g_now), where=(slope != 0) & np.isfinite(slope))
         t_prev, g_prev = t_now, g_now
         # Secant step, at most half the current time either way, then inside the bounds.
         t_now = np.where(alive & (np.abs(g_now) > solver.root.tol),

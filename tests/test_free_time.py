@@ -54,7 +54,18 @@ TARGET = LinearTarget(GOAL - 4.0 * DRIFT, DRIFT)
 
 @pytest.fixture(scope="module")
 def capture():
-    return solve_free_time(SYSTEM, START, target=TARGET, time_weight=WEIGHT, time_guess=4.0, solver=CONFIG)
+    """One target per pair: the drifting one, and one at rest at GOAL (the fixed goal)."""
+    drifts = np.stack([DRIFT, np.zeros(2)])
+    targets = LinearTarget(GOAL - 4.0 * drifts, drifts)
+    return solve_free_time(SYSTEM, np.tile(START, (2, 1)), target=targets, time_weight=WEIGHT, time_guess=4.0,
+                           solver=CONFIG)
+
+
+def test_a_target_at_rest_is_the_fixed_goal(free, capture):
+    r = capture.to_dicts()[1]
+    assert r["converged"], r
+    assert float(capture.duration[1]) == pytest.approx(float(free.duration), rel=1e-9)
+    assert float(capture.objective[1]) == pytest.approx(float(free.objective), rel=1e-9)
 
 
 def test_moving_target_capture_time_is_the_minimum_of_a_fixed_time_scan(capture):
@@ -63,7 +74,7 @@ def test_moving_target_capture_time_is_the_minimum_of_a_fixed_time_scan(capture)
     assert r["residual"] <= 1e-9  # includes H(tf) + w + nu^T d psi/d tf = 0
     # The replay meets the grasp point where it is at T*, with its velocity.
     assert r["openloop_position_error"] <= 1e-6 and r["openloop_velocity_error"] <= 1e-6
-    t_star = float(capture.duration)
+    t_star = float(capture.duration[0])
     # Each fixed T meets the grasp point where it is then.  Through +-1 % the parabola's
     # vertex is 7e-5 from T*; without nu^T d psi/d tf the condition gives a T 2.4 % longer.
     grid = t_star * np.array([0.99, 1.0, 1.01])
@@ -73,7 +84,7 @@ def test_moving_target_capture_time_is_the_minimum_of_a_fixed_time_scan(capture)
     j = np.asarray(scan.objective) + WEIGHT * grid
     a, b, _ = np.polyfit(grid, j, 2)
     assert a > 0 and -b / (2 * a) == pytest.approx(t_star, rel=5e-4)
-    assert float(scan.objective[1]) == pytest.approx(float(capture.objective), rel=1e-7)
+    assert float(scan.objective[1]) == pytest.approx(float(capture.objective[0]), rel=1e-7)
 
 
 def test_free_time_rejects_bad_input():
