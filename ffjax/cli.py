@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 
@@ -74,6 +75,18 @@ def serial_lapack() -> bool:
                 getattr(lib, name)(1)
                 break
     return True
+
+
+def log_stages() -> None:
+    """ffjax's INFO records (the solver's stages) on stderr with their times; other
+    libraries' loggers are left as they are."""
+    logger = logging.getLogger("ffjax")
+    if not any(getattr(h, "ffjax_stages", False) for h in logger.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
+        handler.ffjax_stages = True
+        logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
 
 
 def _enable_x64():
@@ -205,13 +218,16 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="ffjax", description="Optimal trajectories of free-floating space manipulators")
     sub = parser.add_subparsers(dest="command", required=True)
+    verbose = argparse.ArgumentParser(add_help=False)
+    verbose.add_argument("--verbose", action="store_true",
+                         help="log the solver's stages on stderr (collocation, multiple shooting, RK4 steps)")
 
     p = sub.add_parser("reference", help="straight-line reference of one pair (spec §3)")
     _common(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reference)
 
-    p = sub.add_parser("solve", help="optimal trajectory of one pair")
+    p = sub.add_parser("solve", help="optimal trajectory of one pair", parents=[verbose])
     _common(p, free_time=True)
     p.add_argument("--time-weight", type=float, default=None, help="free time: price W of a second, cost int (L + W) dt")
     p.add_argument("--time-guess", type=float, default=4.0, help="free time: the first guess of T (s)")
@@ -224,7 +240,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
 
-    p = sub.add_parser("study", help="Monte Carlo study over random or given pairs")
+    p = sub.add_parser("study", help="Monte Carlo study over random or given pairs", parents=[verbose])
     _common(p, pair=False)
     p.add_argument("--n", type=int, default=None, help="number of random pairs")
     p.add_argument("--seed", type=int, default=0)
@@ -237,7 +253,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-robust", action="store_true", help="skip the continuation retry of failed pairs")
     p.set_defaults(func=cmd_study)
 
-    p = sub.add_parser("plot", help="paper-style figures of one pair")
+    p = sub.add_parser("plot", help="paper-style figures of one pair", parents=[verbose])
     _common(p)
     p.add_argument("--out", required=True)
     p.add_argument("--steps", type=int, default=None, help="RK4 steps (default 200 planar, 400 spatial)")
@@ -263,6 +279,8 @@ def main(argv=None) -> int:
     p.set_defaults(func=cmd_export_mjcf)
 
     args = parser.parse_args(argv)
+    if getattr(args, "verbose", False):
+        log_stages()
     _enable_x64()
     try:
         return args.func(args)

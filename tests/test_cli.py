@@ -117,3 +117,26 @@ def test_entry_point_runs_jax_decompositions_on_one_openblas_thread():
     assert out.returncode == 0, out.stderr
     counts = eval(out.stdout.strip().splitlines()[-1])
     assert counts and all(c == 1 for c in counts), counts
+
+
+def test_verbose_logs_the_solver_stages_on_stderr(capsys):
+    import logging
+
+    from ffjax.cli import log_stages, main
+
+    for command in ("solve", "study", "plot"):
+        with pytest.raises(SystemExit) as done:
+            main([command, "--help"])
+        assert done.value.code == 0 and "--verbose" in capsys.readouterr().out
+    logger = logging.getLogger("ffjax")
+    level, handlers = logger.level, list(logger.handlers)
+    try:
+        log_stages()
+        log_stages()  # a second call adds no second handler
+        logging.getLogger("ffjax.collocation_stage").info("multiple shooting: %d RK4 steps", 800)
+        logging.getLogger("jax").info("not ours")
+        err = capsys.readouterr().err
+        assert err.count("ffjax.collocation_stage: multiple shooting: 800 RK4 steps") == 1 and "not ours" not in err
+    finally:
+        logger.setLevel(level)
+        logger.handlers[:] = handlers
