@@ -136,20 +136,24 @@ def cmd_solve(args) -> int:
 
         if args.time_weight is None:
             raise ValueError("--time free needs --time-weight W (the price of a second; W > 0)")
-        # With --goal-velocity: the grasp point drifts at that velocity through --goal at --time-guess.
+        # With --goal-velocity: the grasp point drifts at that velocity through --goal at --goal-time.
+        if args.goal_time is not None and args.goal_velocity is None:
+            raise ValueError("--goal-time goes with --goal-velocity (the time the drifting grasp point is at --goal)")
         sol = solve_free_time(system, args.start, args.goal, time_weight=args.time_weight, time_guess=args.time_guess,
-                              solver=config, cost=cost, goal_velocity=args.goal_velocity)
+                              solver=config, cost=cost, goal_velocity=args.goal_velocity, goal_time=args.goal_time)
     else:
-        if args.time_weight is not None:
-            raise ValueError("--time-weight goes with --time free")
+        if args.time_weight is not None or args.goal_time is not None:
+            raise ValueError(f"{'--time-weight' if args.time_weight is not None else '--goal-time'} goes with --time free")
         sol = fs.solve(system, args.start, args.goal, args.time, solver=config, cost=cost, goal_velocity=args.goal_velocity)
     rec = sol.to_dicts()[0]
     out = dict(system=system.name, start=list(args.start), goal=list(args.goal), **rec, cost=args.cost, steps=args.steps)
     if args.time == "free":
         out.update(time_free=True, time_weight=args.time_weight,
                    total_objective=None if rec["objective"] is None else rec["objective"] + args.time_weight * rec["time"])
-        if args.goal_velocity is not None:  # where the drifting grasp point is met
-            out["capture_point"] = [g + v * (rec["time"] - args.time_guess) for g, v in zip(args.goal, args.goal_velocity)]
+        if args.goal_velocity is not None:  # where the drifting grasp point is met (null: not converged)
+            t_goal = args.time_guess if args.goal_time is None else args.goal_time
+            out["capture_point"] = None if not rec["converged"] else [
+                g + v * (rec["time"] - t_goal) for g, v in zip(args.goal, args.goal_velocity)]
     out["wall_s"] = time.perf_counter() - t
     _print_json(out) if args.json else print(_human(out))
     return 0
@@ -235,7 +239,9 @@ def main(argv=None) -> int:
                    help="running cost (ffjax.costs.BUILTIN; 'torque' is the paper's)")
     p.add_argument("--goal-velocity", type=float, nargs="+", default=None,
                    help="final end-effector velocity (m/s), the grasp point's; with --time free the grasp point drifts "
-                        "at it through --goal at --time-guess")
+                        "at it through --goal at --goal-time")
+    p.add_argument("--goal-time", type=float, default=None,
+                   help="free time with --goal-velocity: when the grasp point is at --goal (s; default --time-guess)")
     p.add_argument("--steps", type=int, default=None, help="RK4 steps of the extremal (default 200 planar, 400 spatial)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)

@@ -46,9 +46,12 @@ def end_conditions(problem: ocp.Problem, y_f: Array, nu: Array, tf, time_weight:
     x_f, lam_f = y_f[:nx], y_f[nx:]
     u = ocp.optimal_control(problem, x_f, lam_f, tf)
     h = ocp.hamiltonian(problem, x_f, u, lam_f, tf) + time_weight
+    psi = ocp.terminal_function(problem, x_f)
     if target is not None:
-        h = h + jnp.dot(nu, jax.jacfwd(lambda t: _terminal_at(problem, x_f, t, target))(jnp.asarray(tf, x_f.dtype)))
-    return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu), h[None]])
+        tf = jnp.asarray(tf, x_f.dtype)
+        psi, dpsi_dt = jax.jvp(lambda t: _terminal_at(problem, x_f, t, target), (tf,), (jnp.ones_like(tf),))
+        h = h + jnp.dot(nu, dpsi_dt)
+    return jnp.concatenate([psi, lam_f - ocp.transversality(problem, x_f, nu), h[None]])
 
 
 @functools.partial(jax.jit, static_argnames=("static", "time_weight"))
@@ -75,22 +78,30 @@ def _target_states(targets, t: Array) -> tuple[Array, Array]:
 
 
 def _per_pair_targets(target, b: int, n_task: int):
-    """The target with a leading pair axis on every leaf: a shared one (its position
-    (n_task,)) is repeated, a per-pair one (position (b, n_task), every leaf batched) kept."""
-    shape = jax.eval_shape(target.position, 0.0).shape
-    if shape == (n_task,):
-        return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float64), (b,) + jnp.shape(a)), target)
-    if shape == (b, n_task):
-        bad = [jnp.shape(a) for a in jax.tree.leaves(target) if jnp.ndim(a) == 0 or jnp.shape(a)[0] != b]
-        if bad:
-            raise ValueError(f"a per-pair target needs a leading axis of {b} on every field, got shapes {bad}")
-        return jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), target)
-    raise ValueError(f"the target's position must have shape ({n_task},) or ({b}, {n_task}), got {shape}")
+    """The targets stacked on a leading pair axis: one target (shared, repeated) or a list
+    of ``b`` of one kind, each with a position of shape (n_task,)."""
+    many = isinstance(target, (list, tuple))
+    targets = list(target) if many else [target]
+    if many and len(targets) != b:
+        raise ValueError(f"give one target for all pairs or a list of {b} (one per pair), got {len(targets)}")
+    for tg in targets:
+        if not callable(getattr(tg, "position", None)):
+            raise TypeError(f"a target needs a position(t) method (ffjax.target), got {tg!r}")
+        shape = jax.eval_shape(tg.position, jnp.zeros((), jnp.float64)).shape
+        if shape != (n_task,):
+            raise ValueError(f"a target's position must have shape ({n_task},), got {shape}")
+    if not many:
+        targets = targets * b
+    try:
+        return jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(a, jnp.float64) for a in leaves]), *targets)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"the per-pair targets must be of one kind with fields of one shape ({err})") from None
 
 
 def solve_free_time(system: System, start, goal=None, *, time_weight: float, time_guess: float = 4.0, bounds=None,
                     solver: fs.SingleShooting = fs.SingleShooting(), cost=ocp.torque_norm,
-                    max_time_iterations: int = 12, goal_velocity=None, target=None) -> fs.Solution:
+                    max_time_iterations: int = 12, goal_velocity=None, goal_time: float | None = None,
+                    target=None) -> fs.Solution:
     """Optimal transfer with the time of motion free, cost ``int (L + time_weight) dt``.
 
     ``T`` is found by the secant method on ``g(T) = H(tf) + w`` where every evaluation is a
@@ -103,11 +114,13 @@ def solve_free_time(system: System, start, goal=None, *, time_weight: float, tim
     the solver tolerance; the reported ``residual`` is the largest violation of *all* the
     conditions at the final ``(lam0, nu, T)``, ``H(tf) + w`` included.
 
-    Capture of a moving target: ``target`` (:mod:`ffjax.target`, one for all pairs or one
-    per pair) instead of ``goal``; the end-effector meets the grasp point's position and
-    velocity at the free ``T``, and ``g(T)`` gets ``nu^T d psi / d tf``.  ``goal_velocity``
-    with ``goal`` is the grasp point drifting at that constant velocity through ``goal`` at
-    ``time_guess`` (:class:`~ffjax.target.LinearTarget`).
+    Capture of a moving target: ``target`` (:mod:`ffjax.target`: one for all pairs, or a
+    list of one per pair) instead of ``goal``; the end-effector meets the grasp point's
+    position and velocity at the free ``T``, and ``g(T)`` gets ``nu^T d psi / d tf``.
+    ``goal_velocity`` with ``goal`` is the grasp point drifting at that constant velocity
+    through ``goal`` at ``goal_time`` (default ``time_guess``;
+    :class:`~ffjax.target.LinearTarget`).  The grasp point must be reachable at
+    ``time_guess``; a ``T`` where it is not ends unconverged.
 
     Starts from the fixed-time optimum at ``time_guess`` (:func:`ffjax.solve`, which also
     gives ``cost_straight`` at that time for fixed goals).  ``bounds``: (T_min, T_max),
@@ -123,14 +136,17 @@ def solve_free_time(system: System, start, goal=None, *, time_weight: float, tim
         raise ValueError("give exactly one of goal (a fixed or drifting grasp point) or target (ffjax.target)")
     if target is not None and goal_velocity is not None:
         raise ValueError("goal_velocity goes with goal; a target has its own velocity")
+    if goal_time is not None and goal_velocity is None:
+        raise ValueError("goal_time goes with goal_velocity (the time the drifting grasp point is at goal)")
     starts = np.atleast_2d(np.asarray(start, dtype=np.float64))
     single = np.asarray(start).ndim == 1
     b = starts.shape[0]
     if goal is not None:
-        goals = np.broadcast_to(np.atleast_2d(np.asarray(goal, dtype=np.float64)), starts.shape)
+        goals = fs._per_pair("goal", goal, b, system.n_task)
         if goal_velocity is not None:
-            gv = np.broadcast_to(np.asarray(goal_velocity, dtype=np.float64), starts.shape)
-            target = LinearTarget(jnp.asarray(goals - gv * time_guess), jnp.asarray(gv))
+            gv = fs._per_pair("goal_velocity", goal_velocity, b, system.n_task)
+            t_goal = float(time_guess if goal_time is None else goal_time)
+            target = [LinearTarget(jnp.asarray(g - v * t_goal), jnp.asarray(v)) for g, v in zip(goals, gv)]
     targets = None if target is None else _per_pair_targets(target, b, system.n_task)
 
     def goals_at(t):
@@ -157,6 +173,8 @@ def solve_free_time(system: System, start, goal=None, *, time_weight: float, tim
     c0 = np.asarray(fixed.objective)
     t_now = np.clip((3.0 * np.maximum(c0, 1e-300) * t_prev**3 / w) ** 0.25, lo, hi)
     t_now = np.where(np.isfinite(t_now), t_now, t_prev)
+    # A first step clipped onto the guess would give the secant no slope.
+    t_now = np.where(t_now == t_prev, np.where(1.05 * t_prev < hi, 1.05 * t_prev, 0.95 * t_prev), t_now)
     g_now = g_prev
     for _ in range(max_time_iterations):
         g, v = goals_at(t_now)

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -161,7 +162,8 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     config = fs.SingleShooting(steps=steps, robust=robust)
     meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None, robust=robust,
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
-                pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)))
+                pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)),
+                pairs_sha256=hashlib.sha256(np.ascontiguousarray(pairs, dtype="<f8").tobytes()).hexdigest())
     os.makedirs(out, exist_ok=True)
     meta_path, res_path = os.path.join(out, "study.json"), os.path.join(out, "results.csv")
     cols = columns(system)
@@ -174,8 +176,10 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
                 old = json.load(fh)
         except (OSError, json.JSONDecodeError) as err:
             raise ValueError(f"{out}: study.json is missing or corrupt ({err}); refusing to resume") from None
-        # The pairs are identified by their digest, not by the file's path: a moved folder resumes.
-        diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k not in ("chunk", "pairs_file")}
+        # The pairs are identified by their digests, not by the file's path: a moved folder
+        # resumes.  (A folder written before ``pairs_sha256`` existed is checked without it.)
+        skip = {"chunk", "pairs_file"} | ({"pairs_sha256"} if "pairs_sha256" not in old else set())
+        diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k not in skip}
         if diff:
             raise ValueError(f"{out} holds a different study (mismatch in {diff}); refusing to resume")
         done_rows = _read_results(res_path, cols)

@@ -36,6 +36,12 @@ def test_cli_reports_bad_input_clearly():
     assert out.returncode == 2 and "--time free needs --time-weight" in out.stderr
     out = run_cli("solve", *pair, "--time", "4", "--time-weight", "0.01", "--json")
     assert out.returncode == 2 and "--time-weight goes with --time free" in out.stderr
+    out = run_cli("solve", *pair, "--time", "4", "--goal-time", "3", "--json")
+    assert out.returncode == 2 and "--goal-time goes with --time free" in out.stderr
+    out = run_cli("solve", *pair, "--time", "free", "--time-weight", "0.01", "--goal-time", "3", "--json")
+    assert out.returncode == 2 and "--goal-time goes with --goal-velocity" in out.stderr
+    out = run_cli("solve", *pair, "--time", "free", "--time-weight", "0.01", "--goal-velocity", "0.1", "--json")
+    assert out.returncode == 2 and "goal_velocity must have shape (2,)" in out.stderr
     out = run_cli("solve", *pair, "--cost", "nope", "--json")
     assert out.returncode == 2 and "invalid choice: 'nope'" in out.stderr
 

@@ -114,5 +114,5 @@ def test_moved_study_resumes_and_other_pairs_are_refused(pairs_file, uninterrupt
     assert other != moved_pairs.read_text()
     moved_pairs.write_text(other)
     refused = subprocess.run(_cmd(moved_pairs, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
-    assert refused.returncode == 2 and "different study" in refused.stderr and "pairs_digest" in refused.stderr
+    assert refused.returncode == 2 and "different study" in refused.stderr and "pairs_sha256" in refused.stderr
     assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
