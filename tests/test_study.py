@@ -110,9 +110,23 @@ def test_moved_study_resumes_and_other_pairs_are_refused(pairs_file, uninterrupt
     assert resumed.returncode == 0, resumed.stderr
     assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
     assert json.loads((out / "summary.json").read_text())["n_solved_this_run"] == 0
+    # A folder written before study.json had pairs_sha256 resumes on its older digest.
+    meta = json.loads((out / "study.json").read_text())
+    del meta["pairs_sha256"]
+    (out / "study.json").write_text(json.dumps(meta))
+    legacy = subprocess.run(_cmd(moved_pairs, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
+    assert legacy.returncode == 0, legacy.stderr
     other = moved_pairs.read_text().replace("0.45", "0.46")
     assert other != moved_pairs.read_text()
     moved_pairs.write_text(other)
     refused = subprocess.run(_cmd(moved_pairs, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
-    assert refused.returncode == 2 and "different study" in refused.stderr and "pairs_sha256" in refused.stderr
+    assert refused.returncode == 2 and "different study" in refused.stderr and "pairs_digest" in refused.stderr
     assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
+    # Edits that leave the weighted-sum digest as it is are caught by the sha256.
+    fresh = tmp_path / "fresh"
+    shutil.copytree(uninterrupted, fresh)
+    a, b, *rest = PAIRS[0]
+    moved_pairs.write_text(pairs_file.read_text().replace(",".join(map(str, PAIRS[0])),
+                                                          ",".join(map(str, (a + 0.02, b - 0.01, *rest)))))
+    refused = subprocess.run(_cmd(moved_pairs, fresh, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
+    assert refused.returncode == 2 and "pairs_sha256" in refused.stderr and "pairs_digest" not in refused.stderr
