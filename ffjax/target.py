@@ -1,7 +1,8 @@
 """Moving grasp points: where the target's handle is at time ``t``, for capture problems.
 
-A target is a pytree (its array fields vmappable, one target per pair or one for all)
-with ``position(t)`` (n_task,) in the inertial frame.  Its velocity is the time
+A target is a pytree (a registered dataclass of arrays) with ``position(t)`` (n_task,) in
+the inertial frame; :func:`ffjax.free_time.solve_free_time` takes one for all pairs or a
+list of one per pair (of one kind, stacked there on a leading pair axis).  Its velocity is the time
 derivative of that position by forward-mode autodiff (:func:`state`), never written by
 hand, so any model in ``jax.numpy`` serves.
 
