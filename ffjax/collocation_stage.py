@@ -90,9 +90,11 @@ class CollocationStage:
     segments: int = 40
     # Trials, not Jacobians: with ``lazy_jacobian`` a rejected trial costs one residual.
     multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
-        initial_damping=1e-10, line_search=True, max_iterations=100, central_differences=True, lazy_jacobian=True)
+        initial_damping=1e-10, line_search=True, max_iterations=100, central_differences=True, lazy_jacobian=True,
+        log_trials=True)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
-        initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False, lazy_jacobian=True)
+        initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False, lazy_jacobian=True,
+        log_trials=True)
     # Restarts of the SQP from a saddle, ``w + s d`` with ``d`` its unit negative-curvature
     # direction: ``s = escape_step`` then ``-escape_step``, then doubled, until a restart
     # ends at a lower cost; a relative curvature below ``-saddle_tol`` is a saddle.

@@ -20,12 +20,15 @@ vmapped batch keeps every member's own status.
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import jax
 import jax.numpy as jnp
 
 from ffjax import ocp
 from ffjax.integrate import rk4
+
+log = logging.getLogger(__name__)
 
 Array = jax.Array
 
@@ -186,6 +189,16 @@ class LevenbergMarquardt:
     # lazy central trials in 1258 s, 39 eager ones in 1427 s); under ``vmap`` the cond runs
     # both branches, and the compiled loop holds the integration twice.
     lazy_jacobian: bool = False
+    # Every trial on the ``ffjax.shooting`` logger at INFO (a host callback per trial; the
+    # record is written only where that level is enabled, e.g. ``ffjax ... --verbose``):
+    # progress for unbatched solves whose trials take seconds (lemur4's multiple shooting).
+    log_trials: bool = False
+
+
+def _log_trial(it, trial_residual, residual, accepted, damping) -> None:
+    if log.isEnabledFor(logging.INFO):
+        log.info("Levenberg-Marquardt trial %d: max |r| %.3g (%s), iterate %.3g, damping %.2g", int(it),
+                 float(trial_residual), "accepted" if bool(accepted) else "rejected", float(residual), float(damping))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,6 +290,8 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
             fac = jnp.where(accept, 2.0, 2.0 * s["fac"])
             new_dir = jnp.asarray(True)
             alpha = jnp.ones_like(s["alpha"])
+        if solver.log_trials:
+            jax.debug.callback(_log_trial, s["it"], jnp.max(jnp.abs(r_t)), res, accept, mu)
         step = jnp.where(new_dir, direction(j, r, mu), s["step"])
         predicted = -(2.0 * (j.T @ r) @ step + jnp.sum((j @ step) ** 2))
         return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=s["it"] + 1,

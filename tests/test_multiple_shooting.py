@@ -1,6 +1,7 @@
 """Multiple shooting solves the same discrete boundary value problem as single shooting."""
 
 import dataclasses
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -94,6 +95,26 @@ def test_lazy_jacobian_takes_the_same_steps(extremal):
         assert all(int(r.result) == shooting.RESULTS.successful for r in roots)
         assert int(roots[0].iterations) == int(roots[1].iterations) >= 3
         np.testing.assert_allclose(roots[1].z, roots[0].z, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(roots[0].z))))
+
+
+def test_logged_trials_are_the_solve_s(extremal, caplog):
+    """``log_trials``: one INFO record per trial (the guess's evaluation first), the last
+    one the accepted root; the iterates are those of the solve without it."""
+    p, _, _, zn = extremal
+    z0 = zn * (1.0 + 0.05 * np.random.default_rng(1).normal(size=zn.shape))
+    quiet = shooting.LevenbergMarquardt(initial_damping=1e-10, line_search=True, central_differences=True,
+                                        lazy_jacobian=True)
+    with caplog.at_level(logging.INFO, logger="ffjax.shooting"):
+        roots = [jax.jit(lambda zz, s=s: ms.solve_multiple_shooting(p, zz, SEGMENTS, STEPS, s))(z0)
+                 for s in (quiet, dataclasses.replace(quiet, log_trials=True))]
+        jax.block_until_ready(roots)
+        jax.effects_barrier()
+    trials = [r.getMessage() for r in caplog.records if r.name == "ffjax.shooting"]
+    assert int(roots[1].result) == shooting.RESULTS.successful
+    assert len(trials) == int(roots[1].iterations) + 1 == int(roots[0].iterations) + 1
+    assert trials[0].startswith("Levenberg-Marquardt trial 0:") and "(accepted)" in trials[-1]
+    assert float(trials[-1].split("iterate ")[1].split(",")[0]) <= 1e-9
+    np.testing.assert_array_equal(np.asarray(roots[1].z), np.asarray(roots[0].z))
 
 
 def test_bad_segments_are_refused(extremal):
