@@ -161,9 +161,8 @@ def solve_free_time(system: System, start, goal=None, *, time_weight: float, tim
     static = fs._Static(Constant(system), float(time_guess), cost, None, solver)
     w = float(time_weight)
 
-    def conditions(z, t):
-        g, _ = goals_at(t)
-        return np.asarray(_conditions(x0, jnp.asarray(g), jnp.asarray(z), jnp.asarray(t), static, w, targets))
+    def conditions(z, t):  # with targets, ``_conditions`` takes the goals at ``t`` from them
+        return np.asarray(_conditions(x0, jnp.asarray(goals0), jnp.asarray(z), jnp.asarray(t), static, w, targets))
 
     alive = np.asarray(fixed.converged).copy()
     z = np.asarray(fixed.unknowns).copy()
