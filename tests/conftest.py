@@ -1,10 +1,15 @@
 import os
 
-from ffjax.cli import serial_lapack
+import pytest
+
+from ffjax.cli import large_thread_stacks, serial_lapack
 
 # One OpenBLAS thread per process (before jax loads scipy's OpenBLAS): the two workers keep
 # both cores busy, and OpenBLAS's busy-waiting threads then slowed the SQP's decompositions 9x.
 serial_lapack()
+# The thread stacks the entry points give (before XLA starts its threads): the suite runs
+# the library as the command line and the notebooks configure it.
+large_thread_stacks()
 
 import jax  # noqa: E402
 
@@ -23,3 +28,17 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
 jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+@pytest.fixture(scope="module")
+def no_persistent_cache_writes():
+    """Compile in memory only while a module's tests run.  jax 0.10.2 (CPU) segfaulted
+    twice inside its persistent-cache write (``compilation_cache.put_executable_and_time``)
+    of the collocation stage's executables, and clean-clone CI workers crashed twice while
+    compiling the lemur4 straight line in-process (``test_reference[lemur4]``, an 18 MB
+    executable; where in the process was not recorded).  No subprocess reads these
+    programs, so the files that compile the largest ones write no entries."""
+    previous = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)  # checked at every write
+    yield
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)

@@ -90,11 +90,17 @@ def test_entry_point_gives_new_threads_large_stacks():
         libc.pthread_attr_destroy(attr)
         sizes.append(size.value)
 
+    def new_thread_stack():
+        t = threading.Thread(target=own_stack)
+        t.start()
+        t.join()
+        return sizes.pop()
+
+    # conftest already called it: set a small default first, so the size seen is this call's
+    assert large_thread_stacks(1 << 20)
+    assert new_thread_stack() < 2 << 20
     assert large_thread_stacks()
-    t = threading.Thread(target=own_stack)
-    t.start()
-    t.join()
-    assert sizes and sizes[0] >= THREAD_STACK_BYTES
+    assert new_thread_stack() >= THREAD_STACK_BYTES
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")

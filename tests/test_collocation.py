@@ -20,7 +20,8 @@ from ffjax.ocp import torque_norm
 from ffjax.system import planar2
 
 # Module fixtures compile once: keep this file on one pytest-xdist worker.
-pytestmark = pytest.mark.xdist_group("collocation")
+# The stage executables are compiled in memory only (conftest).
+pytestmark = [pytest.mark.xdist_group("collocation"), pytest.mark.usefixtures("no_persistent_cache_writes")]
 
 SYSTEM = planar2()
 START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
@@ -37,19 +38,8 @@ SINGULAR = np.array([[0.7821770123928726, 0.3618720282583222, 0.4245841143617168
                      [0.4169918026872778, 0.27456996589973837, 0.8023746488161783, 0.5883137069445501]])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def no_persistent_cache():
-    """A clean-clone CI run segfaulted inside jax's persistent-cache write
-    (``compilation_cache.put_executable_and_time``) of this file's stage executables
-    (jax 0.10.2, CPU); compile them in memory only."""
-    previous = jax.config.jax_persistent_cache_min_compile_time_secs
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)  # checked at every write
-    yield
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
-
-
 @pytest.fixture(scope="module")
-def solved(no_persistent_cache):
+def solved(no_persistent_cache_writes):
     sol = fs.solve(SYSTEM, START, GOAL, 4.0, solver=CONFIG)
     assert bool(sol.converged) and fs.PATHS[int(sol.path)] == "single_shooting"
     x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]

@@ -10,6 +10,9 @@ from ffjax.ik import initial_state
 from ffjax.reference import reference, straight_line
 from ffjax.system import lemur4, planar2
 
+# lemur4's straight line is an 18 MB executable: compiled in memory only (conftest).
+pytestmark = pytest.mark.usefixtures("no_persistent_cache_writes")
+
 CASES = {
     "planar2": (planar2(), [0.5, 0.3], [0.8, 0.6]),
     "lemur4": (lemur4(), [0.8, -0.1, 0.4], [0.8, -0.1, 0.6]),
