@@ -1,13 +1,17 @@
 """lemur4 random pair 11 (seed 0): the multiple-shooting residual at the collocation stage's
 start, its 40 graded nodes as the stage places them (states and costates linearly
 interpolated between the collocation's samples) vs snapped to the collocation's midpoints
-(the samples themselves), at 800 RK4 steps.  About 15 min on the 2-core CPU.
+(the samples themselves), at 800 RK4 steps; then the same graded start after the SQP on
+twice as many intervals (the stage's mesh refinement, forced: pair 11's mesh error 3.5e-4
+is under ``mesh_tol``).  About 15 min on the 2-core CPU for the first two, 30-60 min more
+for the refined mesh (its compilation and SQP).
 
     PYTHONPATH=. python benchmarks/lemur4_ms_start_residual.py
 
 Writes ``benchmarks/results/lemur4_ms_start_residual.json``.
 """
 
+import dataclasses
 import json
 import os
 import time
@@ -76,7 +80,23 @@ def main():
                graded_linear=dict(max=graded_max, per_segment=graded.tolist(), fractions=np.asarray(fractions).tolist()),
                snapped=dict(max=snapped_max, per_segment=snapped.tolist()),
                wall_s=time.time() - t0)
-    with open(os.path.join(os.path.dirname(__file__), "results", "lemur4_ms_start_residual.json"), "w") as fh:
+    path = os.path.join(os.path.dirname(__file__), "results", "lemur4_ms_start_residual.json")
+    with open(path, "w") as fh:
+        json.dump(out, fh, indent=1)
+    forced = dataclasses.replace(static, config=dataclasses.replace(config, collocation_stage=dataclasses.replace(
+        stage, mesh_tol=0.0)))
+    (fine_res, z_fine, fine_fractions), fine, error, _ = cs._refine_mesh(forced, x0, jnp.asarray(goal), (res, z0, fractions), d)
+    n_fine = fine.config.collocation_stage.collocation.intervals
+    if n_fine == n_int:
+        raise SystemExit("the refined mesh's SQP reached no KKT point")
+    fine_max, fine_defects = defects(resid, z_fine, fine_fractions, k, ny)
+    print(f"refined to {n_fine} intervals: SQP cost {float(fine_res.cost):.6g}, {int(fine_res.iterations)} iterations; "
+          f"max |r| at the start {fine_max:.3g}", flush=True)
+    out.update(first_mesh_error=error, refined=dict(
+        intervals=n_fine, sqp_cost=float(fine_res.cost), sqp_iterations=int(fine_res.iterations),
+        sqp_result=co.COLLOCATION_RESULTS.names[int(fine_res.result)], max=fine_max,
+        per_segment=fine_defects.tolist(), fractions=np.asarray(fine_fractions).tolist()), wall_s=time.time() - t0)
+    with open(path, "w") as fh:
         json.dump(out, fh, indent=1)
 
 
