@@ -14,43 +14,6 @@ from ffjax.ik import initial_state
 from ffjax.reference import reference, straight_line
 from ffjax.system import lemur4, planar2
 
-# lemur4's straight line is an 18 MB executable: compiled in memory only (conftest).
-pytestmark = pytest.mark.usefixtures("no_persistent_cache_writes")
-
-# lemur4's straight line is compiled and checked in a fresh interpreter: jaxlib 0.10.2's
-# CPU compiler segfaulted in ``backend_compile_and_load`` compiling it in a pytest worker
-# that had compiled much of the suite before (three clean-clone suites, faulthandler: the
-# worker's main thread), never in a fresh process (1 MiB and 4 MiB main-thread stacks
-# included).  A crash there fails this test with the child's output, not the worker.
-CHILD = """
-import sys
-from ffjax.cli import large_thread_stacks, serial_lapack
-large_thread_stacks(); serial_lapack()
-import jax
-jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp, numpy as np
-from ffjax import dynamics as dyn
-from ffjax.ik import initial_state
-from ffjax.reference import straight_line
-from ffjax.system import lemur4
-system, start, goal = lemur4(), {start}, {goal}
-q0 = jnp.asarray(initial_state(system, start)[: system.n_q])
-ref = jax.jit(lambda a, b: straight_line(system, q0, a, b, 4.0, steps={steps}))(
-    jnp.asarray(start, dtype=float), jnp.asarray(goal, dtype=float))
-lin, ang = jax.vmap(lambda q, qd: dyn.momentum(system, q, qd))(ref.q, ref.qd)
-np.savez(sys.argv[1], singular=ref.singular, position_error=ref.position_error,
-         velocity_error=ref.velocity_error, q=ref.q, lin=lin, ang=ang)
-"""
-
-
-def run_in_child(tmp_path, start, goal, steps=100):
-    out = tmp_path / "ref.npz"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}  # no cache, no flags
-    proc = subprocess.run([sys.executable, "-c", CHILD.format(start=start, goal=goal, steps=steps), str(out)],
-                          capture_output=True, text=True, timeout=900, env=env)
-    assert proc.returncode == 0, f"child exited with {proc.returncode}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return dict(np.load(out))
-
 CASES = {
     "planar2": (planar2(), [0.5, 0.3], [0.8, 0.6]),
     "lemur4": (lemur4(), [0.8, -0.1, 0.4], [0.8, -0.1, 0.6]),
@@ -63,16 +26,47 @@ def run(system, start, goal, steps=100):
     return f(jnp.asarray(start, dtype=float), jnp.asarray(goal, dtype=float))
 
 
+def checked_quantities(system, start, goal) -> dict:
+    """What the test checks of a straight line, as arrays: its singular flag, final errors,
+    path and momentum."""
+    ref = run(system, start, goal)
+    lin, ang = jax.vmap(lambda q, qd: dyn.momentum(system, q, qd))(ref.q, ref.qd)
+    return dict(singular=ref.singular, position_error=ref.position_error, velocity_error=ref.velocity_error,
+                q=ref.q, lin=lin, ang=ang)
+
+
+# lemur4's straight line (an 18 MB executable) is compiled and checked in a fresh
+# interpreter: jaxlib 0.10.2's CPU compiler segfaulted in ``backend_compile_and_load``
+# compiling it in a pytest worker that had compiled much of the suite before (three
+# clean-clone suites; faulthandler: the worker's main thread), never in a fresh process
+# (1 MiB and 4 MiB main-thread stacks included).  A crash there fails this test with the
+# child's output, not the worker.  The child sets up as the entry points do, without the
+# suite's cache (no ``JAX_*`` variables).
+CHILD = """
+import sys
+from ffjax.cli import large_thread_stacks, serial_lapack
+large_thread_stacks(); serial_lapack()
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_reference import CASES, checked_quantities
+np.savez(sys.argv[2], **checked_quantities(*CASES[sys.argv[3]]))
+"""
+
+
+def checked_in_child(name: str, tmp_path) -> dict:
+    out = tmp_path / "ref.npz"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    proc = subprocess.run([sys.executable, "-c", CHILD, os.path.dirname(__file__), str(out), name],
+                          capture_output=True, text=True, timeout=900, env=env)
+    assert proc.returncode == 0, f"child exited with {proc.returncode}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return dict(np.load(out))
+
+
 @pytest.mark.parametrize("name", CASES)
 def test_reference_reaches_goal_at_rest_with_zero_momentum(name, tmp_path):
-    system, start, goal = CASES[name]
-    if name == "lemur4":
-        ref = run_in_child(tmp_path, start, goal)
-    else:
-        r = run(system, start, goal)
-        lin, ang = jax.vmap(lambda q, qd: dyn.momentum(system, q, qd))(r.q, r.qd)
-        ref = dict(singular=r.singular, position_error=r.position_error, velocity_error=r.velocity_error, q=r.q,
-                   lin=lin, ang=ang)
+    ref = checked_in_child(name, tmp_path) if name == "lemur4" else checked_quantities(*CASES[name])
     assert not bool(ref["singular"])
     assert float(ref["position_error"]) < 1e-9
     assert float(ref["velocity_error"]) < 1e-9
