@@ -44,7 +44,7 @@ def study_figures(rows: list[dict], system_name: str, out: str) -> list[str]:
     ax.set_xlabel("cost reduction (%)")
     ax.set_ylabel("pairs")
     ax.set_title(f"{system_name}: {red.size} converged pairs with a straight-line reference")
-    ax.legend(loc="upper right")
+    ax.legend(loc="best")  # the bars at 100 % can be the highest
     files += _save(fig, out, "reduction_histogram")
 
     fig, ax = plt.subplots(figsize=(5, 5))
