@@ -26,7 +26,8 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    the coarse optimum is an optimum of the discretization and a poor start for multiple
    shooting (lemur4 study pair 0, seed 0: mesh error 9.9e-3 on 100 intervals, 3.9e-4 on
    200; multiple shooting from the 100-interval point did not converge, from the
-   200-interval point it did);
+   200-interval point it did); likewise where the mesh error passes but multiple shooting
+   would start far from a root (max |r| above ``start_tol``: pair 11, below);
 2. states and NLP multipliers as costates at ``segments`` nodes graded by the growth rate
    of the state-costate flow (:func:`ffjax.multiple_shooting.graded_fractions`, measured at
    the collocation's trajectory on uniform nodes);
@@ -110,6 +111,13 @@ class CollocationStage:
     # from its own interpolant, before multiple shooting (``refine = 1``: never).
     mesh_tol: float = 1e-3
     refine: int = 2
+    # ... and one whose mesh error passes but whose multiple-shooting start is far from a
+    # root (max |r| at the graded nodes and the chosen RK4 steps above ``start_tol``): the
+    # costates want a finer mesh than the states (lemur4 study pair 11, seed 0: mesh error
+    # 3.5e-4, start 2.99 on 100 intervals, multiple shooting unfinished after 145 min; on
+    # 200 intervals 0.38, converged; pair 14: 0.075 on 100, converged in 3 iterations).
+    # At most one refinement either way.
+    start_tol: float = 1.0
     # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
     # most ``max_step_doublings`` times, until the estimated replay miss
     # (:func:`ffjax.mesh_refinement.rk4_misses`) is within ``miss_fraction`` of ``check_tol``,
@@ -124,6 +132,8 @@ class CollocationStage:
                 raise ValueError(f"CollocationStage.{name} must be an integer >= {least}, got {value!r}")
         if not self.mesh_tol >= 0.0:
             raise ValueError(f"CollocationStage.mesh_tol must be >= 0, got {self.mesh_tol!r}")
+        if not self.start_tol > 0.0:
+            raise ValueError(f"CollocationStage.start_tol must be > 0, got {self.start_tol!r}")
         if not 0.0 < self.miss_fraction <= 1.0:
             raise ValueError(f"CollocationStage.miss_fraction must be in (0, 1], got {self.miss_fraction!r}")
 
@@ -201,6 +211,15 @@ def with_mesh(static, intervals: int | None = None, steps: int | None = None):
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
+def _start_residual(x0: Array, goal: Array, z0: Array, fractions: Array, static, duration: Array) -> Array:
+    """Multiple shooting's max |r| at its start ``z0`` (the stage's segments at ``fractions``,
+    the solve's RK4 steps)."""
+    p = static.problem(x0, goal, duration=duration)
+    r = ms.multiple_shooting_residual(p, z0, static.config.collocation_stage.segments, static.config.steps, fractions)
+    return jnp.max(jnp.abs(r))
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
 def _mesh_error(x0: Array, goal: Array, w: Array, static, duration: Array) -> Array:
     p = static.problem(x0, goal, duration=duration)
     return jnp.max(mr.mesh_error(p, w, static.config.collocation_stage.collocation.intervals))
@@ -221,21 +240,36 @@ def _rk4_misses(x0: Array, goal: Array, w: Array, t_nodes: Array, static, durati
     return mr.rk4_misses(p, w, stage.collocation.intervals, t_nodes, static.config.steps, stage.max_step_doublings)
 
 
-def _refine_mesh(static, x0, goal, collocated, d) -> tuple[tuple, object, float, int]:
+def _refinement_reason(stage: CollocationStage, error: float, start: float | None = None) -> str | None:
+    """Why an SQP point is solved again on the refined mesh (``None``: it is not): its mesh
+    error over ``mesh_tol``, or its multiple-shooting start ``start`` (max |r|) over
+    ``start_tol``."""
+    if stage.refine < 2:
+        return None
+    if error > stage.mesh_tol:
+        return f"mesh error {error:.2g} > {stage.mesh_tol:.2g}"
+    if start is not None and start > stage.start_tol:
+        return f"multiple shooting would start at max |r| {start:.2g} > {stage.start_tol:.2g}"
+    return None
+
+
+def _refine_mesh(static, x0, goal, collocated, d, start: float | None = None) -> tuple[tuple, object, float, int]:
     """The SQP again on ``refine`` times as many intervals where the point's mesh error
-    exceeds ``mesh_tol`` (from its interpolant; kept where it goes on to multiple shooting).
-    Returns the ``_collocate`` output, the static options it was solved with, the coarse
-    point's mesh error and the SQP iterations spent."""
+    exceeds ``mesh_tol``, or its multiple-shooting start ``start`` exceeds ``start_tol``
+    (:func:`_refinement_reason`; from the point's interpolant; kept where it goes on to
+    multiple shooting).  Returns the ``_collocate`` output, the static options it was solved
+    with, the coarse point's mesh error and the SQP iterations spent."""
     stage = static.config.collocation_stage
     error = float(_mesh_error(x0, goal, collocated[0].w, static, d))
-    if stage.refine < 2 or not error > stage.mesh_tol:
+    reason = _refinement_reason(stage, error, start)
+    if reason is None:
         return collocated, static, error, 0
     fine = with_mesh(static, intervals=stage.collocation.intervals * stage.refine)
     w = _refined_unknowns(x0, goal, collocated[0].w, static, d, stage.refine)
     trial = _collocate(x0, goal, w, fine, d)
     res = trial[0]
-    log.info("collocation: mesh error %.2g > %.2g: on %d intervals %s, cost %.6g, violation %.2g, stationarity %.2g, "
-             "curvature %.3g, %d SQP iterations", error, stage.mesh_tol, fine.config.collocation_stage.collocation.intervals,
+    log.info("collocation: %s: on %d intervals %s, cost %.6g, violation %.2g, stationarity %.2g, curvature %.3g, "
+             "%d SQP iterations", reason, fine.config.collocation_stage.collocation.intervals,
              co.COLLOCATION_RESULTS.names[int(res.result)], float(res.cost), float(res.max_violation),
              float(res.stationarity), float(res.curvature), int(res.iterations))
     if not _near_kkt(stage, res):
@@ -253,6 +287,20 @@ def _shooting_steps(static, x0, goal, w, t_nodes, d) -> tuple[int, float]:
     misses = np.asarray(_rk4_misses(x0, goal, w, t_nodes, static, d))
     j = _first_within(misses, config.collocation_stage.miss_fraction * config.check_tol)
     return config.steps * 2**j, float(misses[j])
+
+
+def _start_of_shooting(static, fine, x0, goal, res, z0, fractions, d) -> tuple[int, float, float]:
+    """Multiple shooting's RK4 steps and estimated replay miss (:func:`_shooting_steps`) for
+    the SQP point ``res`` solved with the options ``fine``, and its start's max |r| at those
+    steps (:func:`_start_residual`, with the solve's options as multiple shooting runs)."""
+    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
+    # The miss estimated on uniform nodes, not on the graded ones: on the graded nodes
+    # the forward dynamics alone under-estimate the extremal's replay miss 8-16x (lemur4
+    # paper case and study pair 0; the costates' RK4 error is not in them), on uniform
+    # ones they are within 3x of it either way.
+    steps, miss = _shooting_steps(fine, x0, goal, res.w, ms.node_times(p, static.config.collocation_stage.segments), d)
+    start = float(_start_residual(jnp.asarray(x0), jnp.asarray(goal), z0, fractions, with_mesh(static, steps=steps), d))
+    return steps, miss, start
 
 
 def _first_within(misses: np.ndarray, tol: float) -> int:
@@ -288,8 +336,9 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     ``y_nodes`` (K, 2 n_x), ``t_nodes`` (K + 1,) and ``steps`` (RK4) for the record,
     ``residual``, ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus
     Levenberg-Marquardt) and the collocation's own result, cost, relative curvature, saddle
-    restarts, mesh error (of the first mesh) and intervals (of the mesh multiple shooting
-    started from)."""
+    restarts, mesh error (of the first mesh), intervals (of the mesh multiple shooting
+    started from) and the start's max |r| (``start_residual``; NaN where the SQP reached no
+    KKT point)."""
     stage = static.config.collocation_stage
     d = jnp.asarray(duration, jnp.float64)
     theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
@@ -301,14 +350,24 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
              float(res.max_violation), float(res.stationarity), float(res.curvature), iterations)
     (res, z0, fractions), escapes, more = _escape_saddles(static, x0, goal, (res, z0, fractions), d)
     iterations += more
-    fine, error = static, np.nan
+    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
+    fine, error, steps, miss, start_residual = static, np.nan, static.config.steps, np.nan, np.nan
     if _near_kkt(stage, res):
         (res, z0, fractions), fine, error, more = _refine_mesh(static, x0, goal, (res, z0, fractions), d)
         iterations += more
+        steps, miss, start_residual = _start_of_shooting(static, fine, x0, goal, res, z0, fractions, d)
+        tried = _refinement_reason(stage, error) is not None  # the mesh error asked for it: at most one refinement
+        if not tried and _refinement_reason(stage, error, start_residual) is not None:
+            (res, z0, fractions), fine, error, more = _refine_mesh(static, x0, goal, (res, z0, fractions), d,
+                                                                   start=start_residual)
+            iterations += more
+            if fine is not static:
+                steps, miss, start_residual = _start_of_shooting(static, fine, x0, goal, res, z0, fractions, d)
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
                collocation_violation=float(res.max_violation), collocation_stationarity=float(res.stationarity),
                collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)],
-               mesh_error=error, intervals=fine.config.collocation_stage.collocation.intervals)
+               mesh_error=error, intervals=fine.config.collocation_stage.collocation.intervals,
+               start_residual=start_residual)
     near = _near_kkt(stage, res)
     if near and int(res.result) != co.COLLOCATION_RESULTS.successful:
         log.info("collocation: %s, within the handoff tolerances: on to multiple shooting",
@@ -316,17 +375,11 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     if near and float(res.curvature) < -stage.saddle_tol:
         log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
                     "no local minimum", float(res.curvature), escapes)
-    p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
     t_nodes = ms.node_times(p, stage.segments, fractions)
-    root, steps = None, static.config.steps
+    root = None
     if near:
-        # The miss estimated on uniform nodes, not on the graded ones: on the graded nodes
-        # the forward dynamics alone under-estimate the extremal's replay miss 8-16x (lemur4
-        # paper case and study pair 0; the costates' RK4 error is not in them), on uniform
-        # ones they are within 3x of it either way.
-        steps, miss = _shooting_steps(fine, x0, goal, res.w, ms.node_times(p, stage.segments), d)
         log.info("multiple shooting: %d RK4 steps (estimated replay miss %.2g), from %d intervals (first mesh error "
-                 "%.2g)", steps, miss, out["intervals"], error)
+                 "%.2g), start max |r| %.2g", steps, miss, out["intervals"], error, start_residual)
         root, steps, more = _shoot_until_replayed(static, x0, goal, z0, fractions, t_nodes, steps, d, replay_miss)
         iterations += more
     if root is None:

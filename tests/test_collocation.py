@@ -305,6 +305,15 @@ def test_mesh_refinement_resolves_the_dynamics(solved):
     with pytest.raises(ValueError, match="refinement factor"):
         mr.refined_unknowns(p, res.w, INTERVALS, 0)
 
+    # The start of multiple shooting (the solve's options: it does not depend on the mesh):
+    # its max |r| as the residual function gives it, and nearer a root from the finer mesh
+    # (4.7e-4 -> 1.2e-4 measured: the multipliers' error falls as h^2).
+    coarse_start = float(cs._start_residual(p.x0, p.goal, *graded, STATIC, d))
+    assert coarse_start == pytest.approx(
+        float(jnp.max(jnp.abs(ms.multiple_shooting_residual(p, graded[0], SEGMENTS, STEPS, graded[1])))), rel=1e-12)
+    fine_start = float(cs._start_residual(p.x0, p.goal, z0, fractions, STATIC, d))
+    assert fine_start <= coarse_start / 2.0
+
     # Multiple shooting does not depend on the mesh: the solve's options (compiled once).
     root = cs._multiple_shooting(p.x0, p.goal, z0, fractions, STATIC, d, exact=False)
     assert int(root.result) == shooting.RESULTS.successful
@@ -376,9 +385,24 @@ def test_replay_check_doubles_the_steps(solved):
     assert steps_once == STEPS and int(once.result) == shooting.RESULTS.successful
 
 
+def test_refinement_reasons():
+    """The mesh is refined where the point's mesh error exceeds ``mesh_tol``, or where its
+    mesh error passes but multiple shooting would start above ``start_tol`` (lemur4 study
+    pair 11: mesh error 3.5e-4, start 2.99; pair 14: start 0.075); never with ``refine = 1``."""
+    stage = cs.CollocationStage()
+    assert "mesh error" in cs._refinement_reason(stage, 9.9e-3)
+    assert "mesh error" in cs._refinement_reason(stage, 9.9e-3, 0.01)
+    assert "max |r| 3 > 1" in cs._refinement_reason(stage, 3.5e-4, 2.99)
+    assert cs._refinement_reason(stage, 3.5e-4, 0.075) is None
+    assert cs._refinement_reason(stage, 3.5e-4) is None
+    assert cs._refinement_reason(stage, float("nan"), float("nan")) is None
+    assert cs._refinement_reason(dataclasses.replace(stage, refine=1), 9.9e-3, 2.99) is None
+    assert cs._refinement_reason(dataclasses.replace(stage, start_tol=5.0), 3.5e-4, 2.99) is None
+
+
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
                                           ("mesh_tol", -1e-3), ("mesh_tol", float("nan")), ("miss_fraction", 0.0),
-                                          ("miss_fraction", 1.5)])
+                                          ("miss_fraction", 1.5), ("start_tol", 0.0), ("start_tol", float("nan"))])
 def test_stage_options_are_checked(field, value):
     with pytest.raises(ValueError, match=f"CollocationStage.{field}"):
         cs.CollocationStage(**{field: value})
