@@ -116,7 +116,7 @@ class CollocationStage:
     # costates want a finer mesh than the states (lemur4 study pair 11, seed 0: mesh error
     # 3.5e-4, start 2.99 on 100 intervals, multiple shooting unfinished after 145 min; on
     # 200 intervals 0.38, converged; pair 14: 0.075 on 100, converged in 3 iterations).
-    # At most one refinement either way.
+    # At most one refinement either way; ``start_tol = inf``: the mesh error alone decides.
     start_tol: float = 1.0
     # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
     # most ``max_step_doublings`` times, until the estimated replay miss

@@ -307,7 +307,7 @@ def test_mesh_refinement_resolves_the_dynamics(solved):
 
     # The start of multiple shooting (the solve's options: it does not depend on the mesh):
     # its max |r| as the residual function gives it, and nearer a root from the finer mesh
-    # (4.7e-4 -> 1.2e-4 measured: the multipliers' error falls as h^2).
+    # (4.7e-4 -> 1.2e-4 measured).
     coarse_start = float(cs._start_residual(p.x0, p.goal, *graded, STATIC, d))
     assert coarse_start == pytest.approx(
         float(jnp.max(jnp.abs(ms.multiple_shooting_residual(p, graded[0], SEGMENTS, STEPS, graded[1])))), rel=1e-12)
