@@ -35,9 +35,9 @@ def no_persistent_cache_writes():
     """Compile in memory only while a module's tests run.  jax 0.10.2 (CPU) segfaulted
     twice inside its persistent-cache write (``compilation_cache.put_executable_and_time``)
     of the collocation stage's executables.  No subprocess reads these programs, so the
-    files that compile the largest ones write no entries.  (lemur4's straight line, which
-    segfaulted in XLA's compilation itself in workers, is compiled in a child process:
-    ``tests/test_reference.py``.)"""
+    files that compile the largest ones write no entries.  (The straight lines of
+    ``tests/test_reference.py``, whose compilation (lemur4) or cache write (planar2, once)
+    segfaulted in workers, are compiled in child processes.)"""
     previous = jax.config.jax_persistent_cache_min_compile_time_secs
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)  # checked at every write
     yield

@@ -35,13 +35,14 @@ def checked_quantities(system, start, goal) -> dict:
                 q=ref.q, lin=lin, ang=ang)
 
 
-# lemur4's straight line (an 18 MB executable) is compiled and checked in a fresh
-# interpreter: jaxlib 0.10.2's CPU compiler segfaulted in ``backend_compile_and_load``
-# compiling it in a pytest worker that had compiled much of the suite before (three
-# clean-clone suites; faulthandler: the worker's main thread), never in a fresh process
-# (1 MiB and 4 MiB main-thread stacks included).  A crash there fails this test with the
-# child's output, not the worker.  The child sets up as the entry points do, without the
-# suite's cache (no ``JAX_*`` variables).
+# Each straight line is compiled and checked in a fresh interpreter: in a pytest worker
+# that had compiled much of the suite before, jaxlib 0.10.2's CPU backend segfaulted on
+# the worker's main thread (faulthandler) compiling lemur4's (an 18 MB executable;
+# ``backend_compile_and_load``, three clean-clone suites) and, once, writing planar2's to
+# the persistent cache (``compilation_cache.put_executable_and_time``, a clean-clone suite
+# of 2026-12-19), never in a fresh process (1 MiB and 4 MiB main-thread stacks included).
+# A crash there fails this test with the child's output, not the worker.  The child sets
+# up as the entry points do, without the suite's cache (no ``JAX_*`` variables).
 CHILD = """
 import sys
 from ffjax.cli import large_thread_stacks, serial_lapack
@@ -66,7 +67,7 @@ def checked_in_child(name: str, tmp_path) -> dict:
 
 @pytest.mark.parametrize("name", CASES)
 def test_reference_reaches_goal_at_rest_with_zero_momentum(name, tmp_path):
-    ref = checked_in_child(name, tmp_path) if name == "lemur4" else checked_quantities(*CASES[name])
+    ref = checked_in_child(name, tmp_path)
     assert not bool(ref["singular"])
     assert float(ref["position_error"]) < 1e-9
     assert float(ref["velocity_error"]) < 1e-9
