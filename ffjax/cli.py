@@ -77,6 +77,25 @@ def serial_lapack() -> bool:
     return True
 
 
+def cpu_devices() -> bool:
+    """One XLA CPU device per core available to this process
+    (``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``, read when jax starts its
+    CPU backend, so before the first computation): a study's chunk is then split over the
+    cores, each solving its own pairs (:mod:`ffjax.devices`).  On a GPU machine the
+    devices are the GPUs and this changes nothing.  Leaves an ``XLA_FLAGS`` that already
+    sets the count alone.  Returns whether it set it."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return False
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < 2:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
+    return True
+
+
 def log_stages() -> None:
     """ffjax's INFO records (the solver's stages) on stderr with their times; other
     libraries' loggers are left as they are."""
@@ -218,6 +237,7 @@ def _human(d: dict) -> str:
 def main(argv=None) -> int:
     large_thread_stacks()
     serial_lapack()
+    cpu_devices()
     from ffjax.costs import BUILTIN
 
     parser = argparse.ArgumentParser(prog="ffjax", description="Optimal trajectories of free-floating space manipulators")

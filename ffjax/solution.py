@@ -1,7 +1,7 @@
 """``ffjax.solve``: optimal end-effector transfers for one pair or a batch.
 
-Pipeline per pair (every stage is ``jax.vmap``-ed over the batch and compiled once per
-batch size and configuration):
+Pipeline per pair (every stage is ``jax.vmap``-ed over the batch, split over the local
+devices (:mod:`ffjax.devices`), and compiled once per batch size and configuration):
 
 1. the straight-line reference (spec §3): ``cost_straight`` and the singularity flag;
 2. the linear-adjoint costate guess along it (:mod:`ffjax.guess`);
@@ -50,6 +50,7 @@ import numpy as np
 from ffjax import ocp, openloop, shooting
 from ffjax.collocation_stage import CollocationStage, solve_by_collocation, with_mesh
 from ffjax.constant import Constant
+from ffjax.devices import mesh_size, over_devices, pairs_mesh, spread
 from ffjax.guess import linear_adjoint_guess
 from ffjax.ik import initial_state, inverse_kinematics
 from ffjax.integrate import rk4
@@ -93,7 +94,9 @@ class SingleShooting:
     # k pairs in sequence (lax.map), so a slow pair holds only its own group.  "auto": 1 on
     # a CPU, None otherwise.  Measured (benchmarks/group_bench.py, 32 planar2 pairs, 2-core
     # CPU): one vmap 57.3 s run / 86 s compile, groups of 1 12.6 s / 38 s, groups of 4
-    # 47.6 s / 16 s; the same 21 pairs converged with the same iteration counts.
+    # 47.6 s / 16 s; the same 21 pairs converged with the same iteration counts.  With
+    # several CPU devices keep 1: a vmap batches the decompositions, which can hang there
+    # (``_over_batch``).
     shoot_group: int | None | str = "auto"
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
@@ -207,6 +210,7 @@ class _Static:
     cost_is_quadratic: bool | None
     config: SingleShooting
     wrench: object = ocp.no_wrench
+    mesh: jax.sharding.Mesh | None = None  # the batch's devices (:mod:`ffjax.devices`)
 
     def problem(self, x0, goal, goal_velocity=None, duration=None) -> ocp.Problem:
         return make_problem(self.system.value, x0, goal, self.duration if duration is None else duration, self.cost,
@@ -214,12 +218,23 @@ class _Static:
 
 
 def _over_batch(one, *args):
-    """``jax.vmap(one)(*args)``; a batch of one runs unbatched (vmap of size 1 measured 3x
-    slower on CPU: its batched tiny matmuls cost more than the plain ones).  ``None``
-    arguments (absent per-pair data) pass through."""
+    """``one`` over the leading (pair) axis of ``args``: ``jax.vmap``, but on a CPU one lane
+    after another (``lax.map``), and a batch of one unbatched.  ``None`` arguments (absent
+    per-pair data) pass through.
+
+    On a CPU a lane runs faster alone than in a vmap (its batched tiny matmuls cost more
+    than the plain ones; a vmap of size 1 measured 3x slower; 64 planar2 pairs in chunks
+    of 32, 2-core CPU, one device: the compiled chunk 36.5 s vmapped, 28.1 s lane by lane,
+    its compilation 67 s and 55 s).  And jaxlib 0.10.2's batched CPU decompositions hand
+    their batch to XLA's CPU thread pool and wait for it: with a device's program on every
+    thread of that pool (several CPU devices, :mod:`ffjax.devices`) they waited for ever
+    (a study on two CPU devices hung in the straight line's batched least squares);
+    unbatched they run in place."""
     if jax.tree.leaves(args)[0].shape[0] == 1:
         out = one(*jax.tree.map(lambda a: a[0], args))
         return jax.tree.map(lambda a: a[None], out)
+    if jax.default_backend() == "cpu":
+        return jax.lax.map(lambda a: one(*a), args)
     return jax.vmap(one)(*args)
 
 
@@ -238,7 +253,7 @@ def _prepare(x0: Array, starts: Array, goals: Array, static: _Static, durations:
         z0 = jnp.where(jnp.all(jnp.isfinite(z0)) & ~ref.singular, z0, jnp.nan)
         return ref.cost, ref.peak_torque, ref.singular, z0
 
-    return _over_batch(one, x0, starts, goals, durations)
+    return over_devices(static.mesh, lambda *a: _over_batch(one, *a), x0, starts, goals, durations)
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -249,15 +264,19 @@ def _shoot(x0: Array, goals: Array, z0: Array, static: _Static, goal_velocities:
     def one(x, g, z, gv, duration):
         return shooting.solve_shooting(static.problem(x, g, gv, duration), z, config.steps, config.root)
 
-    return _in_groups(one, config.shoot_group, x0, goals, z0, goal_velocities, durations)
+    return over_devices(static.mesh, lambda *a: _in_groups(one, config.shoot_group, *a), x0, goals, z0,
+                        goal_velocities, durations)
 
 
 def _in_groups(one, group: int | None, *args):
     """:func:`_over_batch`, or groups of ``group`` pairs in sequence (``lax.map``)."""
     if group == "auto":
         group = 1 if jax.default_backend() == "cpu" else None
-    if group is None or jax.tree.leaves(args)[0].shape[0] <= group:
+    b = jax.tree.leaves(args)[0].shape[0]
+    if b == 1:
         return _over_batch(one, *args)
+    if group is None or b <= group:
+        return jax.vmap(one)(*args)
     if group == 1:
         return jax.lax.map(lambda a: one(*a), args)
     return jax.lax.map(lambda a: one(*a), args, batch_size=group)
@@ -333,7 +352,7 @@ def _finalize(x0: Array, goals: Array, z: Array, static: _Static, goal_velocitie
         p = static.problem(x_init, goal, gv, duration)
         return extremal_record(p, zz[: p.n_state], config.steps, config.check_refine)
 
-    return _over_batch(one, x0, goals, z, goal_velocities, durations)
+    return over_devices(static.mesh, lambda *a: _over_batch(one, *a), x0, goals, z, goal_velocities, durations)
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -446,7 +465,7 @@ def _solve_batch(system, x0, starts, goals, durations, config, cost, quad, *, go
     """The whole pipeline for a batch (validated inputs).  ``durations``: a number or (B,)."""
     b = x0.shape[0]
     durations = np.broadcast_to(np.asarray(durations, dtype=np.float64), (b,))
-    static = _Static(Constant(system), float(durations[0]), cost, quad, config)
+    static = _Static(Constant(system), float(durations[0]), cost, quad, config, mesh=pairs_mesh())
     dur = _durations_arg(durations, static.duration)
     paper = _solve_paper_problem(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), dur)
     extras = goal_velocities is not None or initial_velocities is not None or wrench is not ocp.no_wrench
@@ -523,7 +542,7 @@ def _guess_along(x0: Array, goals: Array, t: Array, x: Array, u: Array, static: 
     def one(xi, g, tt, xx, uu, d):
         return linear_adjoint_guess(static.problem(xi, g, duration=d), tt, xx, uu)
 
-    return _over_batch(one, x0, goals, t, x, u, durations)
+    return over_devices(static.mesh, lambda *a: _over_batch(one, *a), x0, goals, t, x, u, durations)
 
 
 def _from_torque_optimum(static: _Static, x0, starts, goals, dur) -> dict:
@@ -618,27 +637,40 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, np.repeat(a[:1], n - a.shape[0], axis=0)], axis=0) if a.shape[0] < n else a
 
 
-def _continuation_width(config: SingleShooting, b: int) -> int:
-    """Lanes per call of the continuation's stages (``SingleShooting.continuation_group``)."""
+def _continuation_width(config: SingleShooting, b: int, devices: int = 1) -> int:
+    """Lanes per call of the continuation's stages (``SingleShooting.continuation_group``),
+    a multiple of the ``devices`` that share the batch, if ``b`` is."""
     group = config.continuation_group
     if group == "auto":
-        return b if jax.default_backend() == "cpu" else -(-b // 4)
-    return b if group is None else min(group, b)
+        width = b if jax.default_backend() == "cpu" else -(-b // 4)
+    else:
+        width = b if group is None else min(group, b)
+    return width if b % devices else min(b, -(-width // devices) * devices)
 
 
-def _in_padded_groups(stage, width: int, lanes: np.ndarray, *arrays, nan_padded: int | None = None):
+def _in_padded_groups(stage, width: int, lanes: np.ndarray, *arrays, nan_padded: int | None = None, devices: int = 1):
     """``stage(*arrays[lanes])`` (host arrays, leading lane axis, ``None`` passed through)
     in calls of ``width`` lanes, the last padded with copies of its first lane (with NaN in
-    ``arrays[nan_padded]``): one compilation for every call.  Returns the outputs for
-    ``lanes`` as host arrays."""
+    ``arrays[nan_padded]``): one compilation for every call.  The lanes of a call are dealt
+    out over the ``devices`` that split it (:func:`ffjax.devices.spread`).  Returns the
+    outputs for ``lanes`` as host arrays."""
+    slots = spread(width, devices)
     parts = []
     for lo in range(0, lanes.shape[0], width):
         idx = lanes[lo:lo + width]
-        args = [None if a is None else _pad(a[idx], width) for a in arrays]
-        if nan_padded is not None:
-            args[nan_padded][idx.shape[0]:] = np.nan
+        args = []
+        for i, a in enumerate(arrays):
+            if a is None:
+                args.append(None)
+                continue
+            packed = _pad(a[idx], width)
+            if i == nan_padded:
+                packed[idx.shape[0]:] = np.nan
+            placed = np.empty_like(packed)
+            placed[slots] = packed
+            args.append(placed)
         out = stage(*args)
-        parts.append(jax.tree.map(lambda o: np.asarray(o)[:idx.shape[0]], out))
+        parts.append(jax.tree.map(lambda o: np.asarray(o)[slots[:idx.shape[0]]], out))
     return jax.tree.map(lambda *p: np.concatenate(p), *parts)
 
 
@@ -653,7 +685,8 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
     compile once more, at that width)."""
     config = static.config
     b, k = x0.shape[0], lanes.shape[0]
-    width = _continuation_width(config, b)
+    devices = mesh_size(static.mesh)
+    width = _continuation_width(config, b, devices)
     x0l, sl, gl = x0[lanes], starts[lanes], goals[lanes]
     dl = None if dur is None else np.asarray(dur, dtype=np.float64)[lanes]
 
@@ -674,7 +707,7 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
     for _ in range(4):  # nearer goals until the straight line is regular
         todo = np.flatnonzero(~regular)
         sub = sl + alpha0[:, None] * (gl - sl)
-        sing, z_try = _in_padded_groups(prepare, width, todo, x0l, sl, sub, dl)
+        sing, z_try = _in_padded_groups(prepare, width, todo, x0l, sl, sub, dl, devices=devices)
         if z is None:
             z = np.full((k, z_try.shape[1]), np.nan)
         z[todo] = z_try
@@ -693,7 +726,8 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
         alpha = alpha0 + (1.0 - alpha0) * stage / config.continuation_steps
         sub = sl + alpha[:, None] * (gl - sl)
         # Padding lanes start from NaN: their root finds end at once.
-        z_new, residual[todo], result[todo], it = _in_padded_groups(shoot, width, todo, x0l, sub, z, dl, nan_padded=2)
+        z_new, residual[todo], result[todo], it = _in_padded_groups(shoot, width, todo, x0l, sub, z, dl, nan_padded=2,
+                                                                    devices=devices)
         total_it[todo] += it
         good = result[todo] == shooting.RESULTS.successful
         z[todo[good]] = z_new[good]

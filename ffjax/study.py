@@ -2,9 +2,9 @@
 
 * Pairs come from ``--n/--seed`` (uniform in the system's box, spec §4) or a CSV file.
 * Pairs are solved in vmapped chunks of a fixed size (the last one padded), so every chunk
-  reuses one compiled program.  The batch axis is sharded over all local devices with
-  ``jax.sharding`` (several GPUs, or CPU devices from
-  ``XLA_FLAGS=--xla_force_host_platform_device_count=N``), padded to a multiple of them.
+  reuses one compiled program.  A chunk that is a multiple of the local devices (several
+  GPUs, or CPU devices: the command line makes one per core) is split over them, each
+  device solving its own pairs (:mod:`ffjax.devices`); another size runs on one device.
 * Each finished chunk is appended to ``results.csv`` (flushed and fsynced) before the next
   starts; ``--resume`` continues after the last complete chunk.  ``study.json`` records the
   configuration; a results folder that does not match it is refused, never overwritten.
@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import math
 import os
 import time
 
@@ -91,16 +90,8 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _device_sharding():
-    devices = jax.local_devices()
-    if len(devices) == 1:
-        return None
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("pairs",))
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pairs"))
-
-
 def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.SingleShooting, chunk: int) -> list[dict]:
-    """Solve one chunk of pairs (padded to ``chunk`` lanes, sharded over local devices)."""
+    """Solve one chunk of pairs (padded to ``chunk`` lanes, split over the local devices)."""
     k = system.n_task
     ok = np.array([_reachable(system, p[:k], p[k:]) for p in pairs])
     recs: list[dict | None] = [None] * len(pairs)
@@ -110,9 +101,6 @@ def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.S
         sub = np.concatenate([sub, np.repeat(sub[:1], chunk - sub.shape[0], axis=0)])
         starts, goals = sub[:, :k], sub[:, k:]
         x0 = fs.validate_pairs(system, starts, goals, duration)
-        sharding = _device_sharding()
-        if sharding is not None:
-            x0, starts, goals = (jax.device_put(a, sharding) for a in (x0, starts, goals))
         sol = fs._solve_batch(system, x0, starts, goals, duration, config, fs.ocp.torque_norm, None)
         for j, d in zip(idx, sol.to_dicts()[: idx.size]):
             recs[j] = d
@@ -156,9 +144,7 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     if (n is None) == (pairs_file is None):
         raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
     pairs = random_pairs(system_name, n, seed) if pairs_file is None else read_pairs(pairs_file, system)
-    ndev = len(jax.local_devices())
     chunk = max(1, min(chunk, len(pairs)))
-    chunk = int(math.ceil(chunk / ndev) * ndev)
     config = fs.SingleShooting(steps=steps, robust=robust)
     meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None, robust=robust,
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,

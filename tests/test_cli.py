@@ -131,6 +131,29 @@ def test_entry_point_runs_jax_decompositions_on_one_openblas_thread():
     assert counts and all(c == 1 for c in counts), counts
 
 
+@pytest.mark.parametrize("flags", [None, "--xla_force_host_platform_device_count=1"])
+def test_entry_point_makes_one_cpu_device_per_core(flags):
+    """In a fresh process the CLI's set-up gives jax one CPU device per available core (a
+    study's chunk is split over them); an ``XLA_FLAGS`` that sets the count is kept."""
+    script = (
+        "import os\n"
+        "from ffjax.cli import cpu_devices\n"
+        "set_it = cpu_devices()\n"
+        "import jax\n"
+        "print(set_it, len(jax.local_devices()), len(os.sched_getaffinity(0)))\n")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if flags:
+        env["XLA_FLAGS"] = flags
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    set_it, devices, cores = out.stdout.split()
+    if flags:
+        assert (set_it, devices) == ("False", "1")
+    else:
+        assert set_it == str(int(cores) > 1) and int(devices) == int(cores)
+
+
 def test_verbose_logs_the_solver_stages_on_stderr(capsys):
     import logging
 

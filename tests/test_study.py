@@ -27,8 +27,8 @@ def _env(devices: int = 1, cache_writes: bool = True) -> dict:
     if not cache_writes:  # a process killed mid-write would leave a partial cache entry
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1e9"
     env["JAX_PLATFORMS"] = "cpu"
-    if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    # Always explicit: without it the command line makes one CPU device per core.
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env
 
 
