@@ -189,6 +189,16 @@ def _time_arg(value: str):
 
 
 def cmd_study(args) -> int:
+    import jax
+
+    part = (0, 1)
+    if args.distributed:  # before any computation: it sets up this process's devices
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+        part = (jax.process_index(), jax.process_count())
+    elif args.coordinator or args.num_processes is not None or args.process_id is not None:
+        raise SystemExit("ffjax study: --coordinator, --num-processes and --process-id go with --distributed")
+
     import ffjax.solution as fs
     from ffjax.study import run_study
     from ffjax.system import preset
@@ -196,7 +206,7 @@ def cmd_study(args) -> int:
     args.steps = args.steps or fs.default_steps(preset(args.system))
     summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
                         out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps,
-                        robust=not args.no_robust)
+                        robust=not args.no_robust, part=part)
     print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
@@ -277,6 +287,12 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-robust", action="store_true", help="skip the continuation retry of failed pairs")
+    p.add_argument("--distributed", action="store_true",
+                   help="one of several processes (hosts) sharing --out: jax.distributed.initialize(), each process "
+                        "solves its share of the chunks on its own devices, the last to finish merges")
+    p.add_argument("--coordinator", default=None, help="with --distributed: HOST:PORT of process 0 (else detected)")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed (else detected)")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed (else detected)")
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("plot", help="paper-style figures of one pair", parents=[verbose])

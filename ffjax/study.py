@@ -8,6 +8,10 @@
 * Each finished chunk is appended to ``results.csv`` (flushed and fsynced) before the next
   starts; ``--resume`` continues after the last complete chunk.  ``study.json`` records the
   configuration; a results folder that does not match it is refused, never overwritten.
+* Several processes (hosts; ``ffjax study --distributed``) share a study: process ``p`` of
+  ``P`` solves the chunks ``c`` with ``c % P == p`` into ``results.part-p-of-P.csv``, and
+  the process that finds every part complete writes ``results.csv`` (the file one process
+  writes), the summary and the figures.
 * Unreachable pairs are reported in the results (``reference = unreachable``), not crashed
   on.  Unconverged pairs stay in the results with ``converged = false`` and are excluded
   from the statistics, as are pairs with a singular straight line (counted apart).
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import os
 import time
@@ -138,11 +143,39 @@ def summarize(rows: list[dict], system_name: str, wall_s: float, first_chunk_s: 
     return out
 
 
+def _part_indices(n: int, chunk: int, part: tuple[int, int]) -> list[int]:
+    """The pair indices of process ``part[0]`` of ``part[1]``: chunks ``c`` of ``chunk``
+    pairs with ``c % part[1] == part[0]``, in order."""
+    p, count = part
+    return [i for c in range(p, -(-n // chunk), count) for i in range(c * chunk, min((c + 1) * chunk, n))]
+
+
+def _part_path(out: str, part: tuple[int, int]) -> str:
+    return os.path.join(out, "results.csv" if part[1] == 1 else f"results.part-{part[0]}-of-{part[1]}.csv")
+
+
+def _write_new(path: str, text: str) -> None:
+    """Write ``path`` whole or not at all (a sibling file renamed over it)."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w", newline="") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
-              chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True) -> dict:
+              chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True,
+              part: tuple[int, int] = (0, 1)) -> dict:
+    """The study of spec §5.  ``part = (p, P)``: this process is process ``p`` of ``P``
+    (``ffjax study --distributed``): it solves the chunks ``c`` with ``c % P == p`` into
+    ``results.part-p-of-P.csv``, and the process that finds every part complete writes
+    ``results.csv``, the summary and the figures (the same files as one process writes)."""
     system = preset(system_name)
     if (n is None) == (pairs_file is None):
         raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
+    if not (part[1] >= 1 and 0 <= part[0] < part[1]):
+        raise ValueError(f"process {part[0]} of {part[1]}: needs 0 <= process < processes")
     pairs = random_pairs(system_name, n, seed) if pairs_file is None else read_pairs(pairs_file, system)
     chunk = max(1, min(chunk, len(pairs)))
     config = fs.SingleShooting(steps=steps, robust=robust)
@@ -150,12 +183,19 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
                 pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)),
                 pairs_sha256=hashlib.sha256(np.ascontiguousarray(pairs, dtype="<f8").tobytes()).hexdigest())
+    if part[1] > 1:  # the parts are cut by chunks: a resumed part keeps its chunk and process count
+        meta["processes"] = part[1]
     os.makedirs(out, exist_ok=True)
-    meta_path, res_path = os.path.join(out, "study.json"), os.path.join(out, "results.csv")
+    meta_path, res_path = os.path.join(out, "study.json"), _part_path(out, part)
+    mine = _part_indices(len(pairs), chunk, part)
     cols = columns(system)
     done_rows: list[dict] = []
-    if os.path.exists(meta_path) or os.path.exists(res_path):
-        if not resume:
+    # Another process of the same start may have written study.json already; this
+    # process's own results file decides whether it needs --resume.
+    meta_exists, res_exists = os.path.exists(meta_path), os.path.exists(res_path)
+    shared_start = part[1] > 1 and meta_exists and not res_exists
+    if meta_exists or res_exists:
+        if not resume and not shared_start:
             raise ValueError(f"{out} already holds a study; use --resume to continue it or choose another --out")
         try:
             with open(meta_path) as fh:
@@ -164,31 +204,35 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
             raise ValueError(f"{out}: study.json is missing or corrupt ({err}); refusing to resume") from None
         # The pairs are identified by their digests, not by the file's path: a moved folder
         # resumes.  (A folder written before ``pairs_sha256`` existed is checked without it.)
-        skip = {"chunk", "pairs_file"} | ({"pairs_sha256"} if "pairs_sha256" not in old else set())
+        skip = ({"chunk"} if part[1] == 1 else set()) | {"pairs_file"} | ({"pairs_sha256"} if "pairs_sha256" not in old else set())
         diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k not in skip}
+        if old.get("processes", 1) != part[1]:
+            diff["processes"] = (old.get("processes", 1), part[1])
         if diff:
             raise ValueError(f"{out} holds a different study (mismatch in {diff}); refusing to resume")
-        done_rows = _read_results(res_path, cols)
+        if res_exists:
+            done_rows = _read_results(res_path, cols, mine)
+        else:
+            _write_new(res_path, _csv_text(cols))
     else:
-        with open(meta_path, "w") as fh:
-            json.dump(meta, fh, indent=2)
-        with open(res_path, "w", newline="") as fh:
-            csv.writer(fh).writerow(cols)
+        _write_new(meta_path, json.dumps(meta, indent=2))
+        _write_new(res_path, _csv_text(cols))
 
-    bar = _progress(len(pairs), len(done_rows), quiet)
+    bar = _progress(len(mine), len(done_rows), quiet)
     t0 = time.perf_counter()
     first_chunk_s = None
     k = system.n_task
     n_before = len(done_rows)
-    for lo in range(n_before, len(pairs), chunk):
-        hi = min(lo + chunk, len(pairs))
+    todo = mine[n_before:]
+    for lo in range(0, len(todo), chunk):
+        idx = todo[lo:lo + chunk]  # one chunk (a part's chunks are whole: its chunk size is fixed)
         tc = time.perf_counter()
-        recs = solve_chunk(system, pairs[lo:hi], duration, config, chunk)
+        recs = solve_chunk(system, pairs[idx], duration, config, chunk)
         if first_chunk_s is None:
             first_chunk_s = time.perf_counter() - tc  # compile + solve
         rows = []
-        for i, (p, r) in enumerate(zip(pairs[lo:hi], recs)):
-            vals = [lo + i] + list(p[:k]) + list(p[k:]) + [r["reference"], r["converged"], r["cost_straight"],
+        for i, p, r in zip(idx, pairs[idx], recs):
+            vals = [i] + list(p[:k]) + list(p[k:]) + [r["reference"], r["converged"], r["cost_straight"],
                                                           r["cost_optimal"], r["reduction"], r["residual"], r["iterations"],
                                                           r["peak_torque"], r["path"]]
             rows.append([_fmt(float(v)) if isinstance(v, (np.floating,)) else _fmt(v) for v in vals])
@@ -197,10 +241,21 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
             fh.flush()
             os.fsync(fh.fileno())
         done_rows.extend(dict(zip(cols, r)) for r in rows)
-        bar(hi, sum(r["converged"] == "true" for r in done_rows))
+        bar(len(done_rows), sum(r["converged"] == "true" for r in done_rows))
     wall = time.perf_counter() - t0
-    all_rows = _read_results(res_path, cols)
-    summary = summarize(all_rows, system_name, wall, first_chunk_s, len(pairs) - n_before)
+    if part[1] == 1:
+        all_rows = _read_results(res_path, cols)
+    else:
+        all_rows = _merge_parts(out, len(pairs), chunk, part[1], cols)
+        if all_rows is None:  # another process is still solving its part: it will merge
+            mine_rows = _read_results(res_path, cols, mine)
+            summary = summarize(mine_rows, system_name, wall, first_chunk_s, len(mine) - n_before)
+            summary["merged"] = False
+            return summary
+    summary = summarize(all_rows, system_name, wall, first_chunk_s, len(mine) - n_before)
+    if part[1] > 1:
+        # The timings are this (merging) process's; each part's rows are in its own file.
+        summary.update(merged=True, processes=part[1])
     with open(os.path.join(out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
     try:
@@ -212,7 +267,36 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     return summary
 
 
-def _read_results(path: str, cols: list[str]) -> list[dict]:
+def _merge_parts(out: str, n: int, chunk: int, processes: int, cols: list[str]) -> list[dict] | None:
+    """Every part's rows in index order, written to ``results.csv``, once every part of
+    ``processes`` is complete; ``None`` while one is not.  (Each process checks after its
+    own last write, so the last to finish sees every part complete.)"""
+    parts = []
+    for p in range(processes):
+        path = _part_path(out, (p, processes))
+        expected = _part_indices(n, chunk, (p, processes))
+        if not os.path.exists(path):
+            return None
+        rows = _read_results(path, cols, expected)
+        if len(rows) < len(expected):
+            return None
+        parts.extend(rows)
+    rows = sorted(parts, key=lambda r: int(r["index"]))
+    _write_new(os.path.join(out, "results.csv"), _csv_text(cols, [[r[c] for c in cols] for r in rows]))
+    return rows
+
+
+def _csv_text(cols: list[str], rows: list[list] = ()) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(cols)
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _read_results(path: str, cols: list[str], indices: list[int] | None = None) -> list[dict]:
+    """The rows of a results file, checked: its header, full rows, and their indices
+    ``0, 1, ...`` (or the leading ones of ``indices``, a part's)."""
     with open(path, newline="") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
@@ -224,7 +308,7 @@ def _read_results(path: str, cols: list[str]) -> list[dict]:
                 raise ValueError(f"{path}, line {line}: corrupt row {r}; refusing to resume")
             rows.append(dict(zip(cols, r)))
     for i, r in enumerate(rows):
-        if int(r["index"]) != i:
+        if i >= (len(rows) if indices is None else len(indices)) or int(r["index"]) != (i if indices is None else indices[i]):
             raise ValueError(f"{path}: rows out of order at line {i + 2}; refusing to resume")
     return rows
 

@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -100,6 +101,40 @@ def test_two_cpu_devices_give_the_single_device_results(pairs_file, uninterrupte
         for key in ("cost_straight", "cost_optimal", "reduction"):
             if rb[key]:
                 assert float(ra[key]) == pytest.approx(float(rb[key]), rel=1e-10)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_two_processes_give_the_single_process_files(pairs_file, uninterrupted, tmp_path):
+    """Two processes of one study (``--distributed``, jax.distributed's coordinator on this
+    machine) solve alternate chunks into their own part files; the one that finds both
+    parts complete writes ``results.csv``: the single process's file, byte for byte.  A
+    resumed part with another process count is refused."""
+    out = tmp_path / "study"
+    port = _free_port()
+    logs = [(tmp_path / f"stdout{i}", tmp_path / f"stderr{i}") for i in range(2)]  # files: no pipe fills up
+    procs = []
+    for i, (o, e) in enumerate(logs):
+        with open(o, "w") as fo, open(e, "w") as fe:
+            procs.append(subprocess.Popen(_cmd(pairs_file, out, "--distributed", "--coordinator", f"127.0.0.1:{port}",
+                                               "--num-processes", "2", "--process-id", str(i)),
+                                          env=_env(cache_writes=False), stdout=fo, stderr=fe))
+    codes = [p.wait(timeout=900) for p in procs]
+    assert codes == [0, 0], [e.read_text()[-2000:] for _, e in logs]
+    merged = [json.loads(o.read_text())["merged"] for o, _ in logs]
+    assert True in merged
+    with open(out / "results.part-0-of-2.csv", newline="") as fh0, open(out / "results.part-1-of-2.csv", newline="") as fh1:
+        assert [r["index"] for r in csv.DictReader(fh0)] == ["0", "1"]  # chunk 0 (of 2 pairs)
+        assert [r["index"] for r in csv.DictReader(fh1)] == ["2", "3"]  # chunk 1
+    assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n"] == len(PAIRS) and summary["processes"] == 2
+    refused = subprocess.run(_cmd(pairs_file, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
+    assert refused.returncode == 2 and "processes" in refused.stderr
 
 
 def test_moved_study_resumes_and_other_pairs_are_refused(pairs_file, uninterrupted, tmp_path):
