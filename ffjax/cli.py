@@ -191,13 +191,21 @@ def _time_arg(value: str):
 def cmd_study(args) -> int:
     import jax
 
-    part = (0, 1)
-    if args.distributed:  # before any computation: it sets up this process's devices
+    if args.distributed:
+        # jax.distributed tells this process its place in the job (detected from the cluster's
+        # launcher, or from the flags), then lets go before any computation: the processes
+        # exchange nothing, so none waits at the end for the slowest (the client's shutdown
+        # barrier gives up after 300 s and ends the job) or dies with another host.
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
         part = (jax.process_index(), jax.process_count())
-    elif args.coordinator or args.num_processes is not None or args.process_id is not None:
-        raise SystemExit("ffjax study: --coordinator, --num-processes and --process-id go with --distributed")
+        jax.distributed.shutdown()
+    elif args.coordinator:
+        raise SystemExit("ffjax study: --coordinator goes with --distributed")
+    elif (args.num_processes is None) != (args.process_id is None):
+        raise SystemExit("ffjax study: give --num-processes and --process-id together")
+    else:  # without a coordinator: each process started (and resumed) on its own
+        part = (0, 1) if args.num_processes is None else (args.process_id, args.num_processes)
 
     import ffjax.solution as fs
     from ffjax.study import run_study
@@ -288,11 +296,12 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-robust", action="store_true", help="skip the continuation retry of failed pairs")
     p.add_argument("--distributed", action="store_true",
-                   help="one of several processes (hosts) sharing --out: jax.distributed.initialize(), each process "
-                        "solves its share of the chunks on its own devices, the last to finish merges")
+                   help="one of several processes (hosts) sharing --out, placed by jax.distributed.initialize(): "
+                        "each solves its share of the chunks on its own devices, the last to finish merges")
     p.add_argument("--coordinator", default=None, help="with --distributed: HOST:PORT of process 0 (else detected)")
-    p.add_argument("--num-processes", type=int, default=None, help="with --distributed (else detected)")
-    p.add_argument("--process-id", type=int, default=None, help="with --distributed (else detected)")
+    p.add_argument("--num-processes", type=int, default=None,
+                   help="processes sharing --out (with --distributed: else detected; without: no coordinator)")
+    p.add_argument("--process-id", type=int, default=None, help="this process's index, 0 .. num-processes - 1")
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("plot", help="paper-style figures of one pair", parents=[verbose])

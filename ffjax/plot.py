@@ -10,12 +10,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ffjax.atomic import atomic_file  # noqa: E402
+
 
 def _save(fig, out: str, name: str) -> list[str]:
+    """``out/name.png`` and ``.pdf``, each written whole under another name and renamed (two
+    processes of a study that merge at once leave one's file, never a mixture)."""
     paths = []
     for ext in ("png", "pdf"):
         p = os.path.join(out, f"{name}.{ext}")
-        fig.savefig(p, dpi=130, bbox_inches="tight")
+        with atomic_file(p, "wb") as fh:
+            fig.savefig(fh, format=ext, dpi=130, bbox_inches="tight")
         paths.append(p)
     plt.close(fig)
     return paths

@@ -499,10 +499,16 @@ def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
 
 
 def _collocation_first(static: _Static) -> bool:
-    mode = static.config.collocation
+    return collocates_every_pair(static.system.value, static.config)
+
+
+def collocates_every_pair(system: System, config: SingleShooting) -> bool:
+    """Whether every pair goes to the collocation stage first (a spatial system): its
+    pairs are then solved one after another on one device."""
+    mode = config.collocation
     if mode not in ("spatial", "fallback", "never"):
         raise ValueError(f"SingleShooting.collocation must be 'spatial', 'fallback' or 'never', got {mode!r}")
-    return mode != "never" and not static.system.value.planar
+    return mode != "never" and not system.planar
 
 
 def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:

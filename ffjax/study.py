@@ -2,11 +2,12 @@
 
 * Pairs come from ``--n/--seed`` (uniform in the system's box, spec §4) or a CSV file.
 * Pairs are solved in vmapped chunks of a fixed size (the last one padded), so every chunk
-  reuses one compiled program.  A chunk that is a multiple of the local devices (several
-  GPUs, or CPU devices: the command line makes one per core) is split over them, each
-  device solving its own pairs (:mod:`ffjax.devices`); another size runs on one device.
-* Each finished chunk is appended to ``results.csv`` (flushed and fsynced) before the next
-  starts; ``--resume`` continues after the last complete chunk.  ``study.json`` records the
+  reuses one compiled program.  A chunk is split over the local devices (several GPUs, or
+  CPU devices: the command line makes one per core), each device solving its own pairs
+  (:mod:`ffjax.devices`), padded to a multiple of them.
+* Each finished chunk is appended to ``results.csv`` (a part's file with several
+  processes; flushed and fsynced) before the next starts; ``--resume`` continues after the
+  last complete row (a row cut by a kill is dropped).  ``study.json`` records the
   configuration; a results folder that does not match it is refused, never overwritten.
 * Several processes (hosts; ``ffjax study --distributed``) share a study: process ``p`` of
   ``P`` solves the chunks ``c`` with ``c % P == p`` into ``results.part-p-of-P.csv``, and
@@ -30,6 +31,7 @@ import jax
 import numpy as np
 
 from ffjax import solution as fs
+from ffjax.atomic import atomic_file
 from ffjax.ik import initial_state, inverse_kinematics
 from ffjax.system import System, preset
 
@@ -96,14 +98,18 @@ def _fmt(v) -> str:
 
 
 def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.SingleShooting, chunk: int) -> list[dict]:
-    """Solve one chunk of pairs (padded to ``chunk`` lanes, split over the local devices)."""
+    """Solve one chunk of pairs, padded to ``chunk`` lanes, or to the next multiple of the
+    local devices, which split it (:mod:`ffjax.devices`); a spatial system's pairs, solved
+    one after another, to ``chunk`` only."""
     k = system.n_task
     ok = np.array([_reachable(system, p[:k], p[k:]) for p in pairs])
     recs: list[dict | None] = [None] * len(pairs)
     idx = np.flatnonzero(ok)
     if idx.size:
         sub = pairs[idx]
-        sub = np.concatenate([sub, np.repeat(sub[:1], chunk - sub.shape[0], axis=0)])
+        ndev = len(jax.local_devices())
+        width = chunk if fs.collocates_every_pair(system, config) else -(-chunk // ndev) * ndev
+        sub = np.concatenate([sub, np.repeat(sub[:1], width - sub.shape[0], axis=0)])
         starts, goals = sub[:, :k], sub[:, k:]
         x0 = fs.validate_pairs(system, starts, goals, duration)
         sol = fs._solve_batch(system, x0, starts, goals, duration, config, fs.ocp.torque_norm, None)
@@ -155,13 +161,20 @@ def _part_path(out: str, part: tuple[int, int]) -> str:
 
 
 def _write_new(path: str, text: str) -> None:
-    """Write ``path`` whole or not at all (a sibling file renamed over it)."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", newline="") as fh:
+    """Write ``path`` whole or not at all."""
+    with atomic_file(path) as fh:
         fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+
+
+def _drop_partial_row(path: str) -> bool:
+    """Cut a last row that was not written to its end (a process killed inside its
+    append: every complete row ends with a line break).  Returns whether it cut one."""
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if not data or data.endswith(b"\n"):
+            return False
+        fh.truncate(data.rfind(b"\n") + 1)
+        return True
 
 
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
@@ -211,6 +224,7 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
         if diff:
             raise ValueError(f"{out} holds a different study (mismatch in {diff}); refusing to resume")
         if res_exists:
+            _drop_partial_row(res_path)
             done_rows = _read_results(res_path, cols, mine)
         else:
             _write_new(res_path, _csv_text(cols))
@@ -225,7 +239,7 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     n_before = len(done_rows)
     todo = mine[n_before:]
     for lo in range(0, len(todo), chunk):
-        idx = todo[lo:lo + chunk]  # one chunk (a part's chunks are whole: its chunk size is fixed)
+        idx = todo[lo:lo + chunk]  # a chunk (shifted after a run killed inside an append)
         tc = time.perf_counter()
         recs = solve_chunk(system, pairs[idx], duration, config, chunk)
         if first_chunk_s is None:
@@ -256,8 +270,7 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     if part[1] > 1:
         # The timings are this (merging) process's; each part's rows are in its own file.
         summary.update(merged=True, processes=part[1])
-    with open(os.path.join(out, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=2)
+    _write_new(os.path.join(out, "summary.json"), json.dumps(summary, indent=2))
     try:
         from ffjax.plot import study_figures
 
@@ -270,12 +283,17 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
 def _merge_parts(out: str, n: int, chunk: int, processes: int, cols: list[str]) -> list[dict] | None:
     """Every part's rows in index order, written to ``results.csv``, once every part of
     ``processes`` is complete; ``None`` while one is not.  (Each process checks after its
-    own last write, so the last to finish sees every part complete.)"""
+    own last write, so the last to finish sees every part complete; two that finish
+    together both write the same files, each file whole.)"""
     parts = []
     for p in range(processes):
         path = _part_path(out, (p, processes))
         expected = _part_indices(n, chunk, (p, processes))
         if not os.path.exists(path):
+            return None
+        with open(path, newline="") as fh:
+            text = fh.read()
+        if not text.endswith("\n"):  # another process inside its append
             return None
         rows = _read_results(path, cols, expected)
         if len(rows) < len(expected):

@@ -125,16 +125,38 @@ def test_two_processes_give_the_single_process_files(pairs_file, uninterrupted, 
                                           env=_env(cache_writes=False), stdout=fo, stderr=fe))
     codes = [p.wait(timeout=900) for p in procs]
     assert codes == [0, 0], [e.read_text()[-2000:] for _, e in logs]
-    merged = [json.loads(o.read_text())["merged"] for o, _ in logs]
-    assert True in merged
-    with open(out / "results.part-0-of-2.csv", newline="") as fh0, open(out / "results.part-1-of-2.csv", newline="") as fh1:
+    summaries = [json.loads(o.read_text()) for o, _ in logs]
+    assert any(x["merged"] for x in summaries)
+    for x in summaries:  # the merging process's summary is the study's, the other its part's
+        assert x["n"] == (len(PAIRS) if x["merged"] else 2)
+    part1 = out / "results.part-1-of-2.csv"
+    with open(out / "results.part-0-of-2.csv", newline="") as fh0, open(part1, newline="") as fh1:
         assert [r["index"] for r in csv.DictReader(fh0)] == ["0", "1"]  # chunk 0 (of 2 pairs)
         assert [r["index"] for r in csv.DictReader(fh1)] == ["2", "3"]  # chunk 1
-    assert (out / "results.csv").read_text() == (uninterrupted / "results.csv").read_text()
+    expected = (uninterrupted / "results.csv").read_text()
+    assert (out / "results.csv").read_text() == expected
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == len(PAIRS) and summary["processes"] == 2
     refused = subprocess.run(_cmd(pairs_file, out, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
     assert refused.returncode == 2 and "processes" in refused.stderr
+    # Process 1 killed inside its append (its last row cut), resumed on its own, without a
+    # coordinator: it drops the cut row, solves that pair again and merges the same file.
+    data = part1.read_bytes()
+    part1.write_bytes(data[: data.rindex(b"\n", 0, len(data) - 1) + 12])
+    (out / "results.csv").unlink()
+    resumed = subprocess.run(_cmd(pairs_file, out, "--resume", "--num-processes", "2", "--process-id", "1"),
+                             env=_env(cache_writes=False), capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert json.loads(resumed.stdout)["merged"] and json.loads(resumed.stdout)["n_solved_this_run"] == 1
+    assert part1.read_bytes() == data and (out / "results.csv").read_text() == expected
+
+
+@pytest.mark.parametrize("flags,message", [(["--coordinator", "127.0.0.1:1"], "--coordinator goes with --distributed"),
+                                           (["--process-id", "1"], "--num-processes and --process-id together")])
+def test_process_flags_are_checked_before_any_work(pairs_file, tmp_path, flags, message):
+    run = subprocess.run(_cmd(pairs_file, tmp_path / "study", *flags), env=_env(), capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode != 0 and message in run.stderr and not (tmp_path / "study").exists()
 
 
 def test_moved_study_resumes_and_other_pairs_are_refused(pairs_file, uninterrupted, tmp_path):
@@ -165,3 +187,20 @@ def test_moved_study_resumes_and_other_pairs_are_refused(pairs_file, uninterrupt
                                                           ",".join(map(str, (a + 0.02, b - 0.01, *rest)))))
     refused = subprocess.run(_cmd(moved_pairs, fresh, "--resume"), env=_env(), capture_output=True, text=True, timeout=900)
     assert refused.returncode == 2 and "pairs_sha256" in refused.stderr and "pairs_digest" not in refused.stderr
+
+
+def test_atomic_file_replaces_whole_or_leaves_the_old_file(tmp_path):
+    from ffjax.atomic import atomic_file
+
+    path = tmp_path / "summary.json"
+    path.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_file(str(path)) as fh:
+            fh.write("half")
+            raise RuntimeError("killed mid-write")
+    assert path.read_text() == "old" and os.listdir(tmp_path) == ["summary.json"]  # no stray sibling
+    with atomic_file(str(path)) as fh:
+        fh.write("new")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.read_text() == "new" and (path.stat().st_mode & 0o777) == 0o666 & ~mask
