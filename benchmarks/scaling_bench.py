@@ -22,9 +22,10 @@ import resource
 import sys
 import time
 
-from ffjax.cli import serial_lapack
+from ffjax.cli import cpu_devices, serial_lapack
 
 serial_lapack()  # as the command line does (CPU decompositions on one OpenBLAS thread)
+cpu_devices()  # and one CPU device per core (a batch that their number divides is split)
 
 import jax  # noqa: E402
 
@@ -59,7 +60,8 @@ def main():
     dev = jax.devices()[0]
     res = dict(date=time.strftime("%Y-%m-%d %H:%M"), backend=jax.default_backend(), device=str(dev.device_kind),
                host=platform.processor() or platform.machine(), cpus=os.cpu_count(), jax=jax.__version__,
-               python=platform.python_version(), steps=args.steps, chunk=args.chunk, command=" ".join(sys.argv), sizes=[])
+               python=platform.python_version(), steps=args.steps, chunk=args.chunk, command=" ".join(sys.argv),
+               devices=len(jax.local_devices()), sizes=[])
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"scaling_{jax.default_backend()}.json")
     t_start = time.perf_counter()

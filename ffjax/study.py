@@ -1,4 +1,4 @@
-"""Monte Carlo endpoint studies: random or given pairs, chunked, resumable, sharded.
+"""Monte Carlo endpoint studies: random or given pairs, chunked, resumable, split over devices and processes.
 
 * Pairs come from ``--n/--seed`` (uniform in the system's box, spec §4) or a CSV file.
 * Pairs are solved in vmapped chunks of a fixed size (the last one padded), so every chunk

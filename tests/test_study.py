@@ -1,6 +1,7 @@
 """`ffjax study` end to end in subprocesses: an interrupted study resumes to the same
-files, a run sharded over two (forced) CPU devices equals the single-device run, and an
-unreachable pair is reported while the others are solved.  Three easy planar2 pairs,
+files, a run split over two (forced) CPU devices equals the single-device run, two
+processes of one study merge to the single process's file, and an unreachable pair is
+reported while the others are solved.  Three easy planar2 pairs,
 the fast path only (``--no-robust``), 100 RK4 steps: the subprocesses share the
 worker's persistent compile cache (conftest), so only the first run of each device count compiles."""
 
