@@ -325,8 +325,11 @@ def _read_results(path: str, cols: list[str], indices: list[int] | None = None) 
             if len(r) != len(cols):
                 raise ValueError(f"{path}, line {line}: corrupt row {r}; refusing to resume")
             rows.append(dict(zip(cols, r)))
+    expected = range(len(rows)) if indices is None else indices
+    if len(rows) > len(expected):
+        raise ValueError(f"{path}: {len(rows)} rows for {len(expected)} pairs; refusing to resume")
     for i, r in enumerate(rows):
-        if i >= (len(rows) if indices is None else len(indices)) or int(r["index"]) != (i if indices is None else indices[i]):
+        if int(r["index"]) != expected[i]:
             raise ValueError(f"{path}: rows out of order at line {i + 2}; refusing to resume")
     return rows
 
