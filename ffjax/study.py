@@ -166,15 +166,22 @@ def _write_new(path: str, text: str) -> None:
         fh.write(text)
 
 
-def _drop_partial_row(path: str) -> bool:
-    """Cut a last row that was not written to its end (a process killed inside its
-    append: every complete row ends with a line break).  Returns whether it cut one."""
-    with open(path, "rb+") as fh:
-        data = fh.read()
-        if not data or data.endswith(b"\n"):
-            return False
-        fh.truncate(data.rfind(b"\n") + 1)
-        return True
+def _ends_a_row(path: str) -> bool:
+    """Whether the file's last byte ends a row (every complete row ends with a line break)."""
+    with open(path, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        if fh.tell() == 0:
+            return True
+        fh.seek(-1, os.SEEK_END)
+        return fh.read(1) == b"\n"
+
+
+def _drop_partial_row(path: str) -> None:
+    """Cut a last row that was not written to its end (a process killed inside its append)."""
+    if not _ends_a_row(path):
+        with open(path, "rb+") as fh:
+            data = fh.read()
+            fh.truncate(data.rfind(b"\n") + 1)
 
 
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
@@ -262,8 +269,7 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     else:
         all_rows = _merge_parts(out, len(pairs), chunk, part[1], cols)
         if all_rows is None:  # another process is still solving its part: it will merge
-            mine_rows = _read_results(res_path, cols, mine)
-            summary = summarize(mine_rows, system_name, wall, first_chunk_s, len(mine) - n_before)
+            summary = summarize(done_rows, system_name, wall, first_chunk_s, len(mine) - n_before)
             summary["merged"] = False
             return summary
     summary = summarize(all_rows, system_name, wall, first_chunk_s, len(mine) - n_before)
@@ -291,9 +297,7 @@ def _merge_parts(out: str, n: int, chunk: int, processes: int, cols: list[str]) 
         expected = _part_indices(n, chunk, (p, processes))
         if not os.path.exists(path):
             return None
-        with open(path, newline="") as fh:
-            text = fh.read()
-        if not text.endswith("\n"):  # another process inside its append
+        if not _ends_a_row(path):  # another process inside its append
             return None
         rows = _read_results(path, cols, expected)
         if len(rows) < len(expected):
