@@ -33,8 +33,9 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    the collocation's trajectory on uniform nodes);
 3. multiple shooting with central-difference Jacobians and near-Newton steps
    (``multiple_root``: damping 1e-10 relative to diag(J^T J), backtracking; the Jacobian
-   only at accepted points), then, where it has not converged, with the exact forward-mode
-   Jacobian and Nielsen's damping (``exact_root``) from its last iterate.  Near the
+   only at accepted points; stopped where 20 trials have not halved max |r|), then, where it
+   has not converged, with the exact forward-mode Jacobian and Nielsen's damping
+   (``exact_root``) from its last iterate.  Near the
    extremal Newton converges fast; Nielsen's damping from 1e-6 swamps the weak directions
    of the ill-conditioned multiple-shooting Jacobian (cond 1e9 on lemur4): on the lemur4
    paper case (0.131795 point, 40 graded segments, 400 steps) near-Newton with forward
@@ -92,7 +93,7 @@ class CollocationStage:
     # Trials, not Jacobians: with ``lazy_jacobian`` a rejected trial costs one residual.
     multiple_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
         initial_damping=1e-10, line_search=True, max_iterations=100, central_differences=True, lazy_jacobian=True,
-        log_trials=True)
+        log_trials=True, stall_trials=20)
     exact_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(
         initial_damping=1e-6, line_search=False, max_iterations=60, difference_jacobian=False, lazy_jacobian=True,
         log_trials=True)

@@ -193,6 +193,15 @@ class LevenbergMarquardt:
     # record is written only where that level is enabled, e.g. ``ffjax ... --verbose``):
     # progress for unbatched solves whose trials take seconds (lemur4's multiple shooting).
     log_trials: bool = False
+    # Progress check (0: off): every ``stall_trials`` trials the iterate's max |r| must have
+    # fallen to at most ``stall_factor`` times its value at the previous check, else the
+    # solve stops ``stagnated``.  Where the Jacobian, not the model, limits the steps (an
+    # ill-conditioned system and a difference Jacobian: lemur4 study pair 15's multiple
+    # shooting, cond ~1e9, central differences, went from max |r| 3.3e-5 to 2.9e-5 in 34
+    # trials, each full step 100x worse) this hands on to a better Jacobian early instead
+    # of spending the trial budget.
+    stall_trials: int = 0
+    stall_factor: float = 0.5
 
 
 def _log_trial(it, trial_residual, residual, accepted, damping) -> None:
@@ -246,7 +255,9 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
     (the Jacobian is then ready if the step is accepted), so the compiled loop holds a
     single copy of the integration: half the compile time of a separate trial residual.
     With ``solver.lazy_jacobian`` the trial gets its residual alone and the Jacobian
-    follows only where it is accepted.  ``it`` counts trials either way."""
+    follows only where it is accepted.  ``it`` counts trials either way.  With
+    ``solver.stall_trials`` the solve stops ``stagnated`` where a window of that many
+    trials has not lowered max |r| by ``solver.stall_factor``."""
     fun_and_jac = (lambda z: value_and_jacobian(fun, z)) if fun_and_jac is None else fun_and_jac
     n = z0.shape[0]
     dtype = z0.dtype
@@ -294,13 +305,18 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
             jax.debug.callback(_log_trial, s["it"], jnp.max(jnp.abs(r_t)), res, accept, mu)
         step = jnp.where(new_dir, direction(j, r, mu), s["step"])
         predicted = -(2.0 * (j.T @ r) @ step + jnp.sum((j @ step) ** 2))
-        return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=s["it"] + 1,
-                    stalled=~done & (mu > 1e16), done=done)
+        it = s["it"] + 1
+        # The first trial is the guess itself: windows count from it (``it`` = 1).
+        check = (solver.stall_trials > 0) & (it > 1) & ((it - 1) % max(solver.stall_trials, 1) == 0)
+        no_progress = check & (res > solver.stall_factor * s["res_check"])
+        res_check = jnp.where(check | first, res, s["res_check"])
+        return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=it,
+                    stalled=~done & ((mu > 1e16) | no_progress), done=done, res_check=res_check)
 
     init = dict(z=z0, r=jnp.full((n,), jnp.inf, dtype), j=jnp.zeros((n, n), dtype), step=jnp.zeros((n,), dtype),
                 alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), fac=jnp.asarray(2.0, dtype),
                 predicted=jnp.zeros((), dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
-                done=jnp.asarray(False))
+                done=jnp.asarray(False), res_check=jnp.asarray(jnp.inf, dtype))
     s = jax.lax.while_loop(cond, body, init)
     # ``it`` counts residual-and-Jacobian evaluations; the first is at the guess.
     return _finish(s["z"], s["r"], s["it"] - 1, s["stalled"], solver.tol)

@@ -1,0 +1,57 @@
+"""The Levenberg-Marquardt root finder's progress check (``stall_trials``), on linear
+systems whose supplied Jacobian is wrong by a known factor: each near-Newton step then
+shrinks the residual by a known rate, so when the check must stop the solve is known."""
+
+import jax.numpy as jnp
+import pytest
+
+from ffjax import shooting
+
+A = jnp.array([[2.0, 1.0, 0.0], [0.5, 3.0, -1.0], [0.0, 1.0, 4.0]])
+B = jnp.array([1.0, -2.0, 0.5])
+
+
+def _solve(rate: float, **options):
+    """``A z = B`` from z = 0 with the Jacobian ``A / (1 - rate)``: every accepted full step
+    multiplies the residual by ``rate`` exactly."""
+    fun = lambda z: A @ z - B  # noqa: E731
+    solver = shooting.LevenbergMarquardt(initial_damping=1e-14, line_search=True, **options)
+    return shooting.levenberg_marquardt(fun, jnp.zeros(3), solver, lambda z: (fun(z), A / (1.0 - rate)))
+
+
+def test_slow_linear_convergence_stops_stagnated_at_the_first_check():
+    # 0.9^5 = 0.59 > 0.5: the first window of five trials fails the check.
+    root = _solve(0.9, stall_trials=5, stall_factor=0.5)
+    assert int(root.result) == shooting.RESULTS.stagnated
+    assert int(root.iterations) == 5
+    # Without the check the same solve runs to its cap.
+    capped = _solve(0.9, max_iterations=30)
+    assert int(capped.result) == shooting.RESULTS.max_steps_reached
+    assert int(capped.iterations) == 29
+    assert float(capped.residual) < float(root.residual)
+
+
+def test_progress_faster_than_the_factor_is_not_stopped():
+    # 0.8^5 = 0.33 < 0.5: every window passes and the solve converges.
+    root = _solve(0.8, stall_trials=5, stall_factor=0.5, max_iterations=200, tol=1e-10)
+    assert int(root.result) == shooting.RESULTS.successful
+    assert float(jnp.max(jnp.abs(A @ root.z - B))) <= 1e-10
+    # The exact Jacobian converges in one step with or without the check.
+    exact = _solve(0.0, stall_trials=5)
+    assert int(exact.result) == shooting.RESULTS.successful
+    assert int(exact.iterations) == 1
+
+
+@pytest.mark.parametrize("rate", [0.85, 0.95])
+def test_check_compares_against_the_previous_check(rate):
+    # A window of n trials shrinks the residual by rate^n; the solve stops at the first
+    # check whose window shrank it by less than the factor.
+    n, factor = 4, 0.6
+    root = _solve(rate, stall_trials=n, stall_factor=factor, max_iterations=100)
+    passes = rate**n <= factor
+    if passes:
+        assert int(root.result) in (shooting.RESULTS.successful, shooting.RESULTS.max_steps_reached)
+        assert int(root.iterations) > n
+    else:
+        assert int(root.result) == shooting.RESULTS.stagnated
+        assert int(root.iterations) == n
