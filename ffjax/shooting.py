@@ -203,6 +203,12 @@ class LevenbergMarquardt:
     stall_trials: int = 0
     stall_factor: float = 0.5
 
+    def __post_init__(self):
+        if not (isinstance(self.stall_trials, int) and not isinstance(self.stall_trials, bool) and self.stall_trials >= 0):
+            raise ValueError(f"LevenbergMarquardt.stall_trials must be an integer >= 0, got {self.stall_trials!r}")
+        if not 0.0 < self.stall_factor <= 1.0:
+            raise ValueError(f"LevenbergMarquardt.stall_factor must be in (0, 1], got {self.stall_factor!r}")
+
 
 def _log_trial(it, trial_residual, residual, accepted, damping) -> None:
     if log.isEnabledFor(logging.INFO):

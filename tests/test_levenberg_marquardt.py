@@ -55,3 +55,10 @@ def test_check_compares_against_the_previous_check(rate):
     else:
         assert int(root.result) == shooting.RESULTS.stagnated
         assert int(root.iterations) == n
+
+
+@pytest.mark.parametrize("options", [dict(stall_trials=-1), dict(stall_trials=2.5), dict(stall_factor=0.0),
+                                     dict(stall_factor=1.5)])
+def test_bad_progress_check_options_are_refused(options):
+    with pytest.raises(ValueError, match="stall_"):
+        shooting.LevenbergMarquardt(**options)
