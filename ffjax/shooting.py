@@ -287,12 +287,19 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
         accept = first | (jnp.isfinite(f_t) & (f_t < sufficient * f))
         z = jnp.where(accept, z_t, s["z"])
         r = jnp.where(accept, r_t, s["r"])
-        if solver.lazy_jacobian:
-            j = jax.lax.cond(accept, lambda: fun_and_jac(z_t)[1], lambda: s["j"])
-        else:
-            j = jnp.where(accept, j_t, s["j"])
         res = jnp.max(jnp.abs(r))
         done = (res <= solver.tol) | ~jnp.all(jnp.isfinite(r))
+        it = s["it"] + 1
+        # The first trial is the guess itself: windows count from it (``it`` = 1).
+        check = (solver.stall_trials > 0) & (it > 1) & ((it - 1) % max(solver.stall_trials, 1) == 0)
+        no_progress = check & (res > solver.stall_factor * s["res_check"])
+        res_check = jnp.where(check | first, res, s["res_check"])
+        if solver.lazy_jacobian:
+            # Not where the loop ends here: nothing would use that Jacobian.
+            last = done | no_progress | (it >= solver.max_iterations)
+            j = jax.lax.cond(accept & ~last, lambda: fun_and_jac(z_t)[1], lambda: s["j"])
+        else:
+            j = jnp.where(accept, j_t, s["j"])
         if solver.line_search:
             give_up_line = ~accept & (s["alpha"] < 0.1)
             mu = jnp.where(accept, jnp.maximum(0.1 * s["mu"], mu_min),
@@ -311,11 +318,6 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
             jax.debug.callback(_log_trial, s["it"], jnp.max(jnp.abs(r_t)), res, accept, mu)
         step = jnp.where(new_dir, direction(j, r, mu), s["step"])
         predicted = -(2.0 * (j.T @ r) @ step + jnp.sum((j @ step) ** 2))
-        it = s["it"] + 1
-        # The first trial is the guess itself: windows count from it (``it`` = 1).
-        check = (solver.stall_trials > 0) & (it > 1) & ((it - 1) % max(solver.stall_trials, 1) == 0)
-        no_progress = check & (res > solver.stall_factor * s["res_check"])
-        res_check = jnp.where(check | first, res, s["res_check"])
         return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=it,
                     stalled=~done & ((mu > 1e16) | no_progress), done=done, res_check=res_check)
 

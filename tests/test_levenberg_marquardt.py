@@ -2,6 +2,7 @@
 systems whose supplied Jacobian is wrong by a known factor: each near-Newton step then
 shrinks the residual by a known rate, so when the check must stop the solve is known."""
 
+import jax
 import jax.numpy as jnp
 import pytest
 
@@ -62,3 +63,23 @@ def test_check_compares_against_the_previous_check(rate):
 def test_bad_progress_check_options_are_refused(options):
     with pytest.raises(ValueError, match="stall_"):
         shooting.LevenbergMarquardt(**options)
+
+
+@pytest.mark.parametrize("rate, stall, cap, jacobians", [(0.0, 0, 30, 1), (0.9, 5, 100, 5), (0.9, 0, 8, 7)])
+def test_lazy_jacobian_is_not_evaluated_where_the_solve_ends(rate, stall, cap, jacobians):
+    # Lazy: the Jacobian only at accepted trials that the loop goes on from; every trial
+    # here is accepted, so that is every trial but the last (converged, stopped by the
+    # check, or at the cap).
+    calls = []
+    fun = lambda z: A @ z - B  # noqa: E731
+
+    def fun_and_jac(z):
+        jax.debug.callback(lambda: calls.append(1))
+        return fun(z), A / (1.0 - rate)
+
+    solver = shooting.LevenbergMarquardt(initial_damping=1e-14, line_search=True, lazy_jacobian=True,
+                                         stall_trials=stall, max_iterations=cap)
+    root = shooting.levenberg_marquardt(fun, jnp.zeros(3), solver, fun_and_jac)
+    jax.block_until_ready(root.z)
+    assert len(calls) == jacobians
+    assert int(root.iterations) == jacobians
