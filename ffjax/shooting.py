@@ -195,11 +195,12 @@ class LevenbergMarquardt:
     log_trials: bool = False
     # Progress check (0: off): every ``stall_trials`` trials the iterate's max |r| must have
     # fallen to at most ``stall_factor`` times its value at the previous check, else the
-    # solve stops ``stagnated``.  Where the Jacobian, not the model, limits the steps (an
-    # ill-conditioned system and a difference Jacobian: lemur4 study pair 15's multiple
-    # shooting, cond ~1e9, central differences, went from max |r| 3.3e-5 to 2.9e-5 in 34
-    # trials, each full step 100x worse) this hands on to a better Jacobian early instead
-    # of spending the trial budget.
+    # solve stops ``stagnated``: a stalled solve hands on to the next root finder (the
+    # collocation stage's exact Jacobian) instead of spending its trial budget.  lemur4
+    # study pair 15's multiple shooting (central differences, 1,600 steps) went from max |r|
+    # 3.3e-5 to 2.9e-5 in 34 trials, each full step 100x worse; with 20-trial windows it
+    # stopped at trial 60 (README).  Off by default: on planar2 batches every setting that
+    # saved more than 6 % of the iterations lost pairs (``benchmarks/stall_bench.py``).
     stall_trials: int = 0
     stall_factor: float = 0.5
 
