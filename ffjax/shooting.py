@@ -262,9 +262,9 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
     (the Jacobian is then ready if the step is accepted), so the compiled loop holds a
     single copy of the integration: half the compile time of a separate trial residual.
     With ``solver.lazy_jacobian`` the trial gets its residual alone and the Jacobian
-    follows only where it is accepted and the loop goes on from it.  ``it`` counts trials either way.  With
-    ``solver.stall_trials`` the solve stops ``stagnated`` where a window of that many
-    trials has not lowered max |r| by ``solver.stall_factor``."""
+    follows only where it is accepted and the loop goes on from it.  ``it`` counts trials
+    either way.  With ``solver.stall_trials`` the solve stops ``stagnated`` where a window
+    of that many trials has not lowered max |r| by ``solver.stall_factor``."""
     fun_and_jac = (lambda z: value_and_jacobian(fun, z)) if fun_and_jac is None else fun_and_jac
     n = z0.shape[0]
     dtype = z0.dtype
