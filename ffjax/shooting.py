@@ -291,10 +291,13 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
         res = jnp.max(jnp.abs(r))
         done = (res <= solver.tol) | ~jnp.all(jnp.isfinite(r))
         it = s["it"] + 1
-        # The first trial is the guess itself: windows count from it (``it`` = 1).
-        check = (solver.stall_trials > 0) & (it > 1) & ((it - 1) % max(solver.stall_trials, 1) == 0)
-        no_progress = check & (res > solver.stall_factor * s["res_check"])
-        res_check = jnp.where(check | first, res, s["res_check"])
+        if solver.stall_trials:
+            # The first trial is the guess itself: windows count from it (``it`` = 1).
+            check = (it > 1) & ((it - 1) % solver.stall_trials == 0)
+            no_progress = check & (res > solver.stall_factor * s["res_check"])
+            res_check = jnp.where(check | first, res, s["res_check"])
+        else:
+            no_progress, res_check = jnp.asarray(False), s["res_check"]
         if solver.lazy_jacobian:
             # Not where the loop ends here: nothing would use that Jacobian.
             last = done | no_progress | (it >= solver.max_iterations)
