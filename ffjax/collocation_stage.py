@@ -9,7 +9,8 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    for a singular straight line, from the straight line to the farthest regular point on
    the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
-   infeasible guess);
+   infeasible guess); where the SQP from a (sub-)line reaches no KKT point, once more
+   from that interpolation (``second_guess``);
    where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
    eigenvalue, ``CollocationResult.curvature``: Newton-type SQP converges to those too),
    it restarts from the saddle moved along the negative-curvature direction (``escapes``);
@@ -125,6 +126,10 @@ class CollocationStage:
     # and again (within the same most) while the converged extremal's replay misses ``check_tol``.
     max_step_doublings: int = 3
     miss_fraction: float = 0.5
+    # Where the SQP from the straight line (or a sub-line) reaches no point that goes on to
+    # multiple shooting, once more from the joint-space interpolation to the goal's inverse
+    # kinematics before the pair is reported unconverged.
+    second_guess: bool = True
 
     def __post_init__(self):
         for name in ("refine", "max_step_doublings"):
@@ -154,8 +159,9 @@ def _near_kkt(stage: CollocationStage, res: co.CollocationResult) -> bool:
 def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, duration: Array):
     """Collocation unknowns from the straight line, else from its farthest regular sub-line
     (``SUBGOALS``), else from the joint-space interpolation to ``theta_goal`` (the inverse
-    kinematics of the goal; satellite held, zero torques).  Returns ``(w0, kind)`` with
-    ``kind`` the index of the sub-line used, or ``len(SUBGOALS)`` for the interpolation."""
+    kinematics of the goal; satellite held, zero torques).  Returns ``(w0, kind, joint)``
+    with ``kind`` the index of the sub-line used, or ``len(SUBGOALS)`` for the
+    interpolation, and ``joint`` the interpolation's unknowns (the second guess)."""
     p = static.problem(x0, goal, duration=duration)
     n_int = static.config.collocation_stage.collocation.intervals
     nq, nb = p.system.n_q, p.system.n_base
@@ -164,8 +170,8 @@ def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, dura
     s, sd = 3 * tau**2 - 2 * tau**3, 6 * tau * (1 - tau) / p.duration
     dq = jnp.concatenate([jnp.zeros(nb, x0.dtype), theta_goal - p.x0[nb:nq]])
     q = p.x0[None, :nq] + s[:, None] * dq[None]
-    best = co.guess_from_samples(p, n_int, t, jnp.concatenate([q, sd[:, None] * dq[None]], axis=1),
-                                 jnp.zeros((t.shape[0], p.system.n_joints), x0.dtype))
+    joint = co.guess_from_samples(p, n_int, t, jnp.concatenate([q, sd[:, None] * dq[None]], axis=1),
+                                  jnp.zeros((t.shape[0], p.system.n_joints), x0.dtype))
     def sub_line(frac):  # one trace for every fraction (vmapped), not one per fraction
         ref = straight_line(p.system, p.x0[:nq], start, start + frac * (goal - start), p.duration,
                             steps=static.config.reference_steps)
@@ -175,8 +181,7 @@ def _guess(x0: Array, start: Array, goal: Array, theta_goal: Array, static, dura
     ws, usable = jax.vmap(sub_line)(jnp.asarray(SUBGOALS, x0.dtype))
     first = jnp.argmax(usable)  # the longest regular sub-line wins (SUBGOALS is decreasing)
     kind = jnp.where(jnp.any(usable), first, len(SUBGOALS))
-    best = jnp.where(jnp.any(usable), ws[first], best)
-    return best, kind
+    return jnp.where(jnp.any(usable), ws[first], joint), kind, joint
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -331,6 +336,12 @@ def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     return collocated, stage.escapes, iterations
 
 
+def _log_sqp(res: co.CollocationResult, guess: str) -> None:
+    log.info("collocation: %s from %s, cost %.6g, violation %.2g, stationarity %.2g, curvature %.3g, %d SQP iterations",
+             co.COLLOCATION_RESULTS.names[int(res.result)], guess, float(res.cost), float(res.max_violation),
+             float(res.stationarity), float(res.curvature), int(res.iterations))
+
+
 def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.ndarray, duration: float,
                          replay_miss=None) -> dict:
     """One pair through the stage: ``z`` (single-shooting unknowns ``[lam(t0), nu]``),
@@ -343,12 +354,19 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     stage = static.config.collocation_stage
     d = jnp.asarray(duration, jnp.float64)
     theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
-    w0, kind = _guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), theta_goal, static, d)
+    w0, kind, joint = _guess(jnp.asarray(x0), jnp.asarray(start), jnp.asarray(goal), theta_goal, static, d)
+    kind = int(kind)
     res, z0, fractions = _collocate(jnp.asarray(x0), jnp.asarray(goal), w0, static, d)
     iterations = int(res.iterations)
-    log.info("collocation: %s from %s, cost %.6g, violation %.2g, stationarity %.2g, curvature %.3g, %d SQP iterations",
-             co.COLLOCATION_RESULTS.names[int(res.result)], GUESSES[int(kind)], float(res.cost),
-             float(res.max_violation), float(res.stationarity), float(res.curvature), iterations)
+    _log_sqp(res, GUESSES[kind])
+    if not _near_kkt(stage, res) and kind != len(SUBGOALS) and stage.second_guess:
+        # The SQP from a (sub-)line reached no KKT point (lemur4 study pair 16, seed 0: at
+        # its 200-iteration cap, violation 1.4): once more from the joint-space interpolation.
+        trial = _collocate(jnp.asarray(x0), jnp.asarray(goal), joint, static, d)
+        iterations += int(trial[0].iterations)
+        _log_sqp(trial[0], GUESSES[-1])
+        if _near_kkt(stage, trial[0]):
+            (res, z0, fractions), kind = trial, len(SUBGOALS)
     (res, z0, fractions), escapes, more = _escape_saddles(static, x0, goal, (res, z0, fractions), d)
     iterations += more
     p = static.problem(jnp.asarray(x0), jnp.asarray(goal), duration=d)
@@ -366,7 +384,7 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
                 steps, miss, start_residual = _start_of_shooting(static, fine, x0, goal, res, z0, fractions, d)
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
                collocation_violation=float(res.max_violation), collocation_stationarity=float(res.stationarity),
-               collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[int(kind)],
+               collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[kind],
                mesh_error=error, intervals=fine.config.collocation_stage.collocation.intervals,
                start_residual=start_residual)
     near = _near_kkt(stage, res)

@@ -45,7 +45,7 @@ def solved(no_persistent_cache_writes):
     x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]
     p = fs.make_problem(SYSTEM, jnp.asarray(x0), jnp.asarray(GOAL), 4.0)
     d = jnp.asarray(4.0, jnp.float64)  # as the solve passes it (a weak-typed 4.0 would compile the stage again)
-    w0, kind = cs._guess(p.x0, jnp.asarray(START), p.goal, jnp.asarray(inverse_kinematics(SYSTEM, GOAL)), STATIC, d)
+    w0, kind, _ = cs._guess(p.x0, jnp.asarray(START), p.goal, jnp.asarray(inverse_kinematics(SYSTEM, GOAL)), STATIC, d)
     assert cs.GUESSES[int(kind)] == "straight_line_1"
     res, z_graded, fractions = cs._collocate(p.x0, p.goal, w0, STATIC, d)
     return p, sol, res, (z_graded, fractions)
@@ -232,6 +232,27 @@ def test_solve_reaches_singular_straight_lines(solved):
     traj = sol.trajectory
     np.testing.assert_allclose(np.asarray(traj.ee_position[:, -1]), SINGULAR[:, 2:], atol=1e-8)
     assert float(np.max(np.abs(np.asarray(traj.ee_velocity[:, -1])))) <= 1e-8
+
+
+def test_failed_sqp_from_the_line_tries_the_joint_interpolation(solved, monkeypatch):
+    """An SQP from the straight line that reaches no KKT point (here forced: a NaN guess)
+    is followed by one from the joint-space interpolation, whose point goes on to multiple
+    shooting; the record says which guess gave it."""
+    p, sol, _, _ = solved
+    guess = cs._guess
+
+    def broken_line(*args, **kwargs):
+        w0, kind, joint = guess(*args, **kwargs)
+        assert cs.GUESSES[int(kind)] == "straight_line_1"
+        return jnp.full_like(w0, jnp.nan), kind, joint
+
+    monkeypatch.setattr(cs, "_guess", broken_line)
+    out = cs.solve_by_collocation(STATIC, np.asarray(p.x0), START, GOAL, 4.0)
+    assert out["guess"] == "joint_interpolation" and out["collocation_result"] == "successful"
+    assert int(out["result"]) == shooting.RESULTS.successful and out["residual"] <= CONFIG.root.tol
+    # The same extremal as single shooting from the straight line (this pair has one).
+    z_star = np.asarray(sol.unknowns)
+    assert np.max(np.abs(out["z"] - z_star)) <= 1e-7 * np.max(np.abs(z_star))
 
 
 def test_goal_velocity_from_a_collocation_lane_is_recorded_as_solved(solved):
