@@ -9,8 +9,8 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    for a singular straight line, from the straight line to the farthest regular point on
    the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
-   infeasible guess); where the SQP from a (sub-)line reaches no KKT point, once more
-   from that interpolation (``second_guess``);
+   infeasible guess); with ``second_guess``, where the SQP from a (sub-)line reaches no
+   KKT point, once more from that interpolation;
    where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
    eigenvalue, ``CollocationResult.curvature``: Newton-type SQP converges to those too),
    it restarts from the saddle moved along the negative-curvature direction (``escapes``);
@@ -128,8 +128,11 @@ class CollocationStage:
     miss_fraction: float = 0.5
     # Where the SQP from the straight line (or a sub-line) reaches no point that goes on to
     # multiple shooting, once more from the joint-space interpolation to the goal's inverse
-    # kinematics before the pair is reported unconverged.
-    second_guess: bool = True
+    # kinematics before the pair is reported unconverged.  Off by default: on lemur4 study
+    # pair 16 (seed 0), the one pair where it was tried, the second SQP also stopped at its
+    # 200-iteration cap (violation 0.05; from the straight line 21) and the pair took 49 min
+    # instead of 26 (README).
+    second_guess: bool = False
 
     def __post_init__(self):
         for name in ("refine", "max_step_doublings"):
@@ -360,8 +363,7 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     iterations = int(res.iterations)
     _log_sqp(res, GUESSES[kind])
     if not _near_kkt(stage, res) and kind != len(SUBGOALS) and stage.second_guess:
-        # The SQP from a (sub-)line reached no KKT point (lemur4 study pair 16, seed 0: at
-        # its 200-iteration cap, violation 1.4): once more from the joint-space interpolation.
+        # The SQP from a (sub-)line reached no KKT point: once more from the joint-space interpolation.
         trial = _collocate(jnp.asarray(x0), jnp.asarray(goal), joint, static, d)
         iterations += int(trial[0].iterations)
         _log_sqp(trial[0], GUESSES[-1])

@@ -30,7 +30,7 @@ STEPS, INTERVALS, SEGMENTS = 100, 20, 10
 # (robust=False: the singular pairs go from the fast path straight to the collocation stage.)
 CONFIG = fs.SingleShooting(steps=STEPS, reference_steps=50, robust=False, collocation="fallback",
                            collocation_stage=cs.CollocationStage(collocation=co.Collocation(intervals=INTERVALS),
-                                                                 segments=SEGMENTS))
+                                                                 segments=SEGMENTS, second_guess=True))
 STATIC = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, CONFIG)
 # Random pairs of the 30-pair study (seed 0) whose straight line is dynamically singular:
 # the first has a regular sub-line for the guess, the second none (joint interpolation).
@@ -235,8 +235,9 @@ def test_solve_reaches_singular_straight_lines(solved):
 
 
 def test_failed_sqp_from_the_line_tries_the_joint_interpolation(solved, monkeypatch):
-    """An SQP from the straight line that reaches no KKT point (here forced: a NaN guess)
-    is followed by one from the joint-space interpolation, whose point goes on to multiple
+    """With ``second_guess`` (on in this file's options), an SQP from the straight line that
+    reaches no KKT point (here forced: a NaN guess) is followed by one from the joint-space
+    interpolation, whose point goes on to multiple
     shooting; the record says which guess gave it."""
     p, sol, _, _ = solved
     guess = cs._guess
