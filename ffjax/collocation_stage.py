@@ -139,6 +139,8 @@ class CollocationStage:
             value, least = getattr(self, name), 1 if name == "refine" else 0
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"CollocationStage.{name} must be an integer >= {least}, got {value!r}")
+        if not isinstance(self.second_guess, bool):
+            raise ValueError(f"CollocationStage.second_guess must be True or False, got {self.second_guess!r}")
         if not self.mesh_tol >= 0.0:
             raise ValueError(f"CollocationStage.mesh_tol must be >= 0, got {self.mesh_tol!r}")
         if not self.start_tol > 0.0:

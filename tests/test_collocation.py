@@ -237,8 +237,8 @@ def test_solve_reaches_singular_straight_lines(solved):
 def test_failed_sqp_from_the_line_tries_the_joint_interpolation(solved, monkeypatch):
     """With ``second_guess`` (on in this file's options), an SQP from the straight line that
     reaches no KKT point (here forced: a NaN guess) is followed by one from the joint-space
-    interpolation, whose point goes on to multiple
-    shooting; the record says which guess gave it."""
+    interpolation, whose point goes on to multiple shooting; the record says which guess
+    gave it."""
     p, sol, _, _ = solved
     guess = cs._guess
 
@@ -424,7 +424,8 @@ def test_refinement_reasons():
 
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
                                           ("mesh_tol", -1e-3), ("mesh_tol", float("nan")), ("miss_fraction", 0.0),
-                                          ("miss_fraction", 1.5), ("start_tol", 0.0), ("start_tol", float("nan"))])
+                                          ("miss_fraction", 1.5), ("start_tol", 0.0), ("start_tol", float("nan")),
+                                          ("second_guess", 1)])
 def test_stage_options_are_checked(field, value):
     with pytest.raises(ValueError, match=f"CollocationStage.{field}"):
         cs.CollocationStage(**{field: value})
