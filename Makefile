@@ -17,9 +17,10 @@ install: $(STAMP)
 study: $(STAMP)
 	$(VENV)/bin/ffjax study --system planar2 --n 30 --seed 0 --time 4 --out results/planar2-n30-seed0
 
-# Two workers; a file with module fixtures stays on one worker (its xdist_group mark).
+# Two workers; a file with module fixtures stays on one worker (its xdist_group mark); a
+# test whose worker crashed runs once more (tests/run_suite.sh says when).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q -n 2 --dist loadgroup tests
+	tests/run_suite.sh $(VENV)/bin/python $(VENV)/test.log
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/solve_bench.py
