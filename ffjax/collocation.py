@@ -83,6 +83,7 @@ class Collocation:
     max_backtracks: int = 40
     curvature: float = 1e-8  # kappa: the least curvature of the reduced Hessian, relative to max |diag W|
     filter_size: int = 64  # the last this many filter entries are kept
+    verbose: bool = False  # print one line per SQP iteration (``jax.debug.print``)
 
 
 @jax.tree_util.register_dataclass
@@ -551,7 +552,8 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
         slot = n_filt % filt.shape[1]
         entry = jnp.stack([(1 - 1e-5) * theta, cost - 1e-5 * theta])
         filt = jnp.where(augment, filt.at[:, slot].set(entry), filt)
-        return w_next, lmb + alpha * (lmb_new - lmb), delta, filt, n_filt + augment.astype(n_filt.dtype), accepted
+        return (w_next, lmb + alpha * (lmb_new - lmb), delta, filt, n_filt + augment.astype(n_filt.dtype), accepted,
+                phase, alpha)
 
     def body(state):
         """Measure the iterate (all derivatives in one pass, ``_derivatives``); stop
@@ -577,7 +579,13 @@ def solve_collocation(problem: ocp.Problem, w0: Array, options: Collocation = Co
                     jnp.asarray(True))
 
         def step():
-            w_t, lmb_t, delta_t, filt_t, n_filt_t, accepted_t = move(w, lmb, filt, n_filt, bounds, (cost, g, c, a, hl))
+            w_t, lmb_t, delta_t, filt_t, n_filt_t, accepted_t, phase, alpha = move(w, lmb, filt, n_filt, bounds,
+                                                                                   (cost, g, c, a, hl))
+            if options.verbose:
+                jax.debug.print("SQP {it}: cost {cost:.6g}, theta {theta:.3g}, max|c| {viol:.3g}, stationarity "
+                                "{stat:.3g}, delta {delta:.3g}, phase {phase} (0 full, 1 search, 2 restore, 3 failed), "
+                                "alpha {alpha:.3g}", it=it, cost=cost, theta=theta, viol=viol, stat=stat,
+                                delta=delta_t, phase=phase, alpha=alpha)
             return w_t, lmb_t, delta_t, filt_t, n_filt_t, bounds, accepted_t
 
         def keep():

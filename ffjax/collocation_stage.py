@@ -9,8 +9,12 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    for a singular straight line, from the straight line to the farthest regular point on
    the way (1/2, 1/4 or 1/8 of the way, over the whole time), else from a joint-space
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
-   infeasible guess); with ``second_guess``, where the SQP from a (sub-)line reaches no
-   KKT point, once more from that interpolation;
+   infeasible guess); where that SQP reaches no KKT point, the SQP from the same guess on
+   ``coarse_factor`` times fewer intervals, then on the stage's mesh from the coarse
+   point's interpolant (mesh continuation: lemur4 study pair 16, seed 0, failed on 100
+   intervals from the straight line and converged this way, README); with
+   ``second_guess``, where that too reaches no KKT point, once more from the joint-space
+   interpolation;
    where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
    eigenvalue, ``CollocationResult.curvature``: Newton-type SQP converges to those too),
    it restarts from the saddle moved along the negative-curvature direction (``escapes``);
@@ -133,10 +137,19 @@ class CollocationStage:
     # 200-iteration cap (violation 0.05; from the straight line 21) and the pair took 49 min
     # instead of 26 (README).
     second_guess: bool = False
+    # Where the SQP from the guess on the stage's mesh reaches no point that goes on to
+    # multiple shooting: the same guess on ``coarse_factor`` times fewer intervals, then the
+    # stage's mesh from the coarse point's interpolant (1: never; skipped, with a warning,
+    # where it does not divide ``collocation.intervals``).  lemur4 study pair 16 (seed 0), from the straight line: on 100
+    # intervals the SQP stopped infeasible at its 200-iteration cap; on 25 it converged in 40
+    # iterations (cost 0.071758, mesh error 1.1), and on 100 from there in 35 (0.106148,
+    # curvature +9.5e-4; IPOPT from the straight line on 100: 0.149394).  On 50 intervals
+    # from the line the SQP converged to another point, 0.463345 (63 iterations).
+    coarse_factor: int = 4
 
     def __post_init__(self):
-        for name in ("refine", "max_step_doublings"):
-            value, least = getattr(self, name), 1 if name == "refine" else 0
+        for name in ("refine", "max_step_doublings", "coarse_factor"):
+            value, least = getattr(self, name), 0 if name == "max_step_doublings" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"CollocationStage.{name} must be an integer >= {least}, got {value!r}")
         if not isinstance(self.second_guess, bool):
@@ -242,6 +255,12 @@ def _refined_unknowns(x0: Array, goal: Array, w: Array, static, duration: Array,
     return mr.refined_unknowns(p, w, static.config.collocation_stage.collocation.intervals, factor)
 
 
+@functools.partial(jax.jit, static_argnames=("static", "factor"))
+def _coarsened_unknowns(x0: Array, goal: Array, w: Array, static, duration: Array, factor: int) -> Array:
+    p = static.problem(x0, goal, duration=duration)
+    return mr.coarsened_unknowns(p, w, static.config.collocation_stage.collocation.intervals, factor)
+
+
 @functools.partial(jax.jit, static_argnames=("static",))
 def _rk4_misses(x0: Array, goal: Array, w: Array, t_nodes: Array, static, duration: Array) -> Array:
     """The replay miss estimated on the collocation's motion with segments ``t_nodes`` at
@@ -341,6 +360,37 @@ def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     return collocated, stage.escapes, iterations
 
 
+def _coarse_mesh(static):
+    """``static`` with the stage's collocation on ``coarse_factor`` times fewer intervals
+    (and no continuation of its own)."""
+    stage = static.config.collocation_stage
+    coarse = dataclasses.replace(stage, coarse_factor=1, collocation=dataclasses.replace(
+        stage.collocation, intervals=stage.collocation.intervals // stage.coarse_factor))
+    return dataclasses.replace(static, config=dataclasses.replace(static.config, collocation_stage=coarse))
+
+
+def _from_coarse_mesh(static, x0, goal, w0, d) -> tuple[tuple | None, int]:
+    """Mesh continuation (``coarse_factor``): the SQP from ``w0`` on the coarse mesh, then
+    on the stage's mesh from the coarse point's interpolant.  Returns the ``_collocate``
+    output on the stage's mesh (``None`` where the coarse SQP reaches no KKT point) and
+    the SQP iterations spent."""
+    stage = static.config.collocation_stage
+    factor, n = stage.coarse_factor, stage.collocation.intervals
+    if factor < 2:
+        return None, 0
+    if n % factor:
+        log.warning("collocation: coarse_factor %d does not divide %d intervals: no mesh continuation", factor, n)
+        return None, 0
+    coarse = _coarse_mesh(static)
+    res = _collocate(x0, goal, _coarsened_unknowns(x0, goal, w0, static, d, factor), coarse, d)[0]
+    _log_sqp(res, f"the same guess on {n // factor} intervals")
+    if not _near_kkt(stage, res):
+        return None, int(res.iterations)
+    trial = _collocate(x0, goal, _refined_unknowns(x0, goal, res.w, coarse, d, factor), static, d)
+    _log_sqp(trial[0], f"the {n // factor}-interval point on {n} intervals")
+    return trial, int(res.iterations) + int(trial[0].iterations)
+
+
 def _log_sqp(res: co.CollocationResult, guess: str) -> None:
     log.info("collocation: %s from %s, cost %.6g, violation %.2g, stationarity %.2g, curvature %.3g, %d SQP iterations",
              co.COLLOCATION_RESULTS.names[int(res.result)], guess, float(res.cost), float(res.max_violation),
@@ -353,9 +403,9 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     ``y_nodes`` (K, 2 n_x), ``t_nodes`` (K + 1,) and ``steps`` (RK4) for the record,
     ``residual``, ``result`` (``shooting.RESULTS``), ``iterations`` (SQP plus
     Levenberg-Marquardt) and the collocation's own result, cost, relative curvature, saddle
-    restarts, mesh error (of the first mesh), intervals (of the mesh multiple shooting
-    started from) and the start's max |r| (``start_residual``; NaN where the SQP reached no
-    KKT point)."""
+    restarts, whether the point came by way of the coarse mesh (``coarse_mesh``), mesh
+    error (of the first mesh), intervals (of the mesh multiple shooting started from) and
+    the start's max |r| (``start_residual``; NaN where the SQP reached no KKT point)."""
     stage = static.config.collocation_stage
     d = jnp.asarray(duration, jnp.float64)
     theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
@@ -364,6 +414,12 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     res, z0, fractions = _collocate(jnp.asarray(x0), jnp.asarray(goal), w0, static, d)
     iterations = int(res.iterations)
     _log_sqp(res, GUESSES[kind])
+    continued = False  # whether the point came by way of the coarse mesh
+    if not _near_kkt(stage, res):
+        trial, more = _from_coarse_mesh(static, jnp.asarray(x0), jnp.asarray(goal), w0, d)
+        iterations += more
+        if trial is not None and _near_kkt(stage, trial[0]):
+            (res, z0, fractions), continued = trial, True
     if not _near_kkt(stage, res) and kind != len(SUBGOALS) and stage.second_guess:
         # The SQP from a (sub-)line reached no KKT point: once more from the joint-space interpolation.
         trial = _collocate(jnp.asarray(x0), jnp.asarray(goal), joint, static, d)
@@ -389,6 +445,7 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     out = dict(collocation_result=co.COLLOCATION_RESULTS.names[int(res.result)], collocation_cost=float(res.cost),
                collocation_violation=float(res.max_violation), collocation_stationarity=float(res.stationarity),
                collocation_curvature=float(res.curvature), escapes=escapes, guess=GUESSES[kind],
+               coarse_mesh=continued,
                mesh_error=error, intervals=fine.config.collocation_stage.collocation.intervals,
                start_residual=start_residual)
     near = _near_kkt(stage, res)

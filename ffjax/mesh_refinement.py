@@ -40,7 +40,7 @@ from ffjax.openloop import hermite_weights
 
 Array = jax.Array
 
-__all__ = ["mesh_error", "refined_unknowns", "torque_spline", "rk4_misses"]
+__all__ = ["mesh_error", "refined_unknowns", "coarsened_unknowns", "torque_spline", "rk4_misses"]
 
 
 def _torque_interpolant(u0: Array, um: Array, u1: Array, s):
@@ -99,6 +99,19 @@ def refined_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: int
     x_new = jnp.concatenate([xs[:, 0], x[-1:]])
     u_new = jnp.concatenate([us[:, 0], u[-1:]])
     return co.pack(problem, x_new, u_new, us[:, 1])
+
+
+def coarsened_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: int) -> Array:
+    """The unknowns ``w`` on ``factor`` times fewer intervals (``factor`` divides
+    ``intervals``): the states and torques at every ``factor``-th node, the midpoint torques
+    where the coarse midpoints fall (a node for an even ``factor``, a midpoint for an odd
+    one).  Every value is one of ``w``'s, none interpolated."""
+    if factor < 1 or intervals % factor:
+        raise ValueError(f"the coarsening factor must be a positive integer dividing {intervals}, got {factor}")
+    x, u, um = co.unpack(problem, w, intervals)
+    j = jnp.arange(intervals // factor) * factor + factor // 2  # the node at or the interval around each coarse midpoint
+    um_coarse = u[j] if factor % 2 == 0 else um[j]
+    return co.pack(problem, x[::factor], u[::factor], um_coarse)
 
 
 def torque_spline(problem: ocp.Problem, w: Array, intervals: int):

@@ -219,6 +219,23 @@ def test_wrong_shapes_are_refused(solved):
         co.solve_collocation(p, res.w, co.Collocation(intervals=0))
 
 
+def test_verbose_sqp_prints_one_line_per_iteration(solved, capfd):
+    """``Collocation.verbose``: one line per SQP iteration, numbered from 0, and the same
+    point as the stage's quiet solve from the same guess."""
+    p, _, res, _ = solved
+    d = jnp.asarray(4.0, jnp.float64)
+    w0, _, _ = cs._guess(p.x0, jnp.asarray(START), p.goal, jnp.asarray(inverse_kinematics(SYSTEM, GOAL)), STATIC, d)
+    loud = jax.jit(lambda w: co.solve_collocation(p, w, dataclasses.replace(CONFIG.collocation_stage.collocation,
+                                                                            verbose=True)))(w0)
+    jax.effects_barrier()
+    lines = [line for line in capfd.readouterr().out.splitlines() if line.startswith("SQP ")]
+    assert len(lines) == int(loud.iterations) >= 2
+    assert [int(line.split(":")[0].split()[1]) for line in lines] == list(range(int(loud.iterations)))
+    assert int(loud.result) == co.COLLOCATION_RESULTS.successful
+    assert float(loud.cost) == pytest.approx(float(res.cost), rel=1e-10)
+    np.testing.assert_allclose(np.asarray(loud.w), np.asarray(res.w), rtol=0, atol=1e-8)
+
+
 def test_solve_reaches_singular_straight_lines(solved):
     """The pairs single shooting and the continuation cannot start (no straight line) are
     solved by the collocation stage, and the solve's own checks (residual, open-loop
@@ -252,6 +269,34 @@ def test_failed_sqp_from_the_line_tries_the_joint_interpolation(solved, monkeypa
     assert out["guess"] == "joint_interpolation" and out["collocation_result"] == "successful"
     assert int(out["result"]) == shooting.RESULTS.successful and out["residual"] <= CONFIG.root.tol
     # The same extremal as single shooting from the straight line (this pair has one).
+    z_star = np.asarray(sol.unknowns)
+    assert np.max(np.abs(out["z"] - z_star)) <= 1e-7 * np.max(np.abs(z_star))
+
+
+def test_failed_sqp_goes_on_by_way_of_a_coarse_mesh(solved, monkeypatch):
+    """An SQP on the stage's mesh that reaches no KKT point (here forced: its result is
+    replaced by an infeasible stop at the cap) is followed by the SQP from the same guess
+    on ``coarse_factor`` times fewer intervals, then on the stage's mesh from that point:
+    the same extremal as single shooting, the record says it came by the coarse mesh."""
+    p, sol, res, _ = solved
+    collocate, meshes = cs._collocate, []
+
+    def first_fails(x0, goal, w0, static, duration):
+        out = collocate(x0, goal, w0, static, duration)
+        meshes.append(static.config.collocation_stage.collocation.intervals)
+        if len(meshes) == 1:
+            stopped = dataclasses.replace(out[0], result=jnp.asarray(co.COLLOCATION_RESULTS.max_steps_reached),
+                                          max_violation=jnp.asarray(1.0))
+            return (stopped, *out[1:])
+        return out
+
+    monkeypatch.setattr(cs, "_collocate", first_fails)
+    factor = CONFIG.collocation_stage.coarse_factor
+    out = cs.solve_by_collocation(STATIC, np.asarray(p.x0), START, GOAL, 4.0)
+    assert meshes == [INTERVALS, INTERVALS // factor, INTERVALS]
+    assert out["coarse_mesh"] and out["guess"] == "straight_line_1" and out["collocation_result"] == "successful"
+    assert out["collocation_cost"] == pytest.approx(float(res.cost), rel=1e-8)
+    assert int(out["result"]) == shooting.RESULTS.successful and out["residual"] <= CONFIG.root.tol
     z_star = np.asarray(sol.unknowns)
     assert np.max(np.abs(out["z"] - z_star)) <= 1e-7 * np.max(np.abs(z_star))
 
@@ -326,6 +371,13 @@ def test_mesh_refinement_resolves_the_dynamics(solved):
         np.testing.assert_array_equal(np.asarray(ug[::factor]), np.asarray(u))
     with pytest.raises(ValueError, match="refinement factor"):
         mr.refined_unknowns(p, res.w, INTERVALS, 0)
+    # Coarsening takes the refinement back (its nodes are the coarse nodes, its torque at
+    # the old midpoints the quadratic's, for even and odd factors), to rounding.
+    for factor in (2, 3, 4):
+        back = mr.coarsened_unknowns(p, mr.refined_unknowns(p, res.w, INTERVALS, factor), factor * INTERVALS, factor)
+        np.testing.assert_allclose(np.asarray(back), np.asarray(res.w), rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="coarsening factor"):
+        mr.coarsened_unknowns(p, res.w, INTERVALS, 3)
 
     # The start of multiple shooting (the solve's options: it does not depend on the mesh):
     # its max |r| as the residual function gives it, and nearer a root from the finer mesh
@@ -425,7 +477,7 @@ def test_refinement_reasons():
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
                                           ("mesh_tol", -1e-3), ("mesh_tol", float("nan")), ("miss_fraction", 0.0),
                                           ("miss_fraction", 1.5), ("start_tol", 0.0), ("start_tol", float("nan")),
-                                          ("second_guess", 1)])
+                                          ("second_guess", 1), ("coarse_factor", 0), ("coarse_factor", 4.0)])
 def test_stage_options_are_checked(field, value):
     with pytest.raises(ValueError, match=f"CollocationStage.{field}"):
         cs.CollocationStage(**{field: value})
