@@ -140,9 +140,10 @@ class CollocationStage:
     # Where the SQP from the guess on the stage's mesh reaches no point that goes on to
     # multiple shooting: the same guess on ``coarse_factor`` times fewer intervals, then the
     # stage's mesh from the coarse point's interpolant (1: never; skipped, with a warning,
-    # where it does not divide ``collocation.intervals``).  lemur4 study pair 16 (seed 0), from the straight line: on 100
-    # intervals the SQP stopped infeasible at its 200-iteration cap; on 25 it converged in 40
-    # iterations (cost 0.071758, mesh error 1.1), and on 100 from there in 35 (0.106148,
+    # where it does not divide ``collocation.intervals``).  lemur4 study pair 16 (seed 0),
+    # from the straight line: on 100 intervals the SQP stopped infeasible at its
+    # 200-iteration cap; on 25 (the 100-interval guess coarsened) it converged in 51
+    # iterations (cost 0.0717584, mesh error 1.1), and on 100 from there in 49 (0.106148,
     # curvature +9.5e-4; IPOPT from the straight line on 100: 0.149394).  On 50 intervals
     # from the line the SQP converged to another point, 0.463345 (63 iterations).
     coarse_factor: int = 4

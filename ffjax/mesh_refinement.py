@@ -109,7 +109,8 @@ def coarsened_unknowns(problem: ocp.Problem, w: Array, intervals: int, factor: i
     if factor < 1 or intervals % factor:
         raise ValueError(f"the coarsening factor must be a positive integer dividing {intervals}, got {factor}")
     x, u, um = co.unpack(problem, w, intervals)
-    j = jnp.arange(intervals // factor) * factor + factor // 2  # the node at or the interval around each coarse midpoint
+    # The fine node at (even factor), or the fine interval around (odd), each coarse midpoint.
+    j = jnp.arange(intervals // factor) * factor + factor // 2
     um_coarse = u[j] if factor % 2 == 0 else um[j]
     return co.pack(problem, x[::factor], u[::factor], um_coarse)
 
