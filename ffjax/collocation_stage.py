@@ -361,15 +361,6 @@ def _escape_saddles(static, x0, goal, collocated, d) -> tuple[tuple, int, int]:
     return collocated, stage.escapes, iterations
 
 
-def _coarse_mesh(static):
-    """``static`` with the stage's collocation on ``coarse_factor`` times fewer intervals
-    (and no continuation of its own)."""
-    stage = static.config.collocation_stage
-    coarse = dataclasses.replace(stage, coarse_factor=1, collocation=dataclasses.replace(
-        stage.collocation, intervals=stage.collocation.intervals // stage.coarse_factor))
-    return dataclasses.replace(static, config=dataclasses.replace(static.config, collocation_stage=coarse))
-
-
 def _from_coarse_mesh(static, x0, goal, w0, d) -> tuple[tuple | None, int]:
     """Mesh continuation (``coarse_factor``): the SQP from ``w0`` on the coarse mesh, then
     on the stage's mesh from the coarse point's interpolant.  Returns the ``_collocate``
@@ -382,7 +373,7 @@ def _from_coarse_mesh(static, x0, goal, w0, d) -> tuple[tuple | None, int]:
     if n % factor:
         log.warning("collocation: coarse_factor %d does not divide %d intervals: no mesh continuation", factor, n)
         return None, 0
-    coarse = _coarse_mesh(static)
+    coarse = with_mesh(static, intervals=n // factor)
     res = _collocate(x0, goal, _coarsened_unknowns(x0, goal, w0, static, d, factor), coarse, d)[0]
     _log_sqp(res, f"the same guess on {n // factor} intervals")
     if not _near_kkt(stage, res):
