@@ -11,8 +11,9 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    interpolation to the goal's inverse kinematics with zero torques (the SQP repairs the
    infeasible guess); where that SQP reaches no KKT point, the SQP from the same guess on
    ``coarse_factor`` times fewer intervals, then on the stage's mesh from the coarse
-   point's interpolant (mesh continuation: lemur4 study pair 16, seed 0, failed on 100
-   intervals from the straight line and converged this way, README); with
+   point's interpolant (mesh continuation: on lemur4 study pair 16, seed 0, the SQP failed
+   on 100 intervals from the straight line and reached a strict local minimum this way,
+   README); with
    ``second_guess``, where that too reaches no KKT point, once more from the joint-space
    interpolation;
    where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
