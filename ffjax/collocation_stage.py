@@ -13,9 +13,8 @@ default: the straight-line costate guess diverges on lemur4, spec §6):
    ``coarse_factor`` times fewer intervals, then on the stage's mesh from the coarse
    point's interpolant (mesh continuation: on lemur4 study pair 16, seed 0, the SQP failed
    on 100 intervals from the straight line and reached a strict local minimum this way,
-   README); with
-   ``second_guess``, where that too reaches no KKT point, once more from the joint-space
-   interpolation;
+   README); with ``second_guess``, where that too reaches no KKT point, once more from the
+   joint-space interpolation;
    where the SQP ends at a saddle (a KKT point whose reduced Hessian has a negative
    eigenvalue, ``CollocationResult.curvature``: Newton-type SQP converges to those too),
    it restarts from the saddle moved along the negative-curvature direction (``escapes``);
