@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 import warnings
 from typing import Callable
 
@@ -58,7 +59,23 @@ def _add(a, b):
             return b
     elif _is_const(b) and b == 0:
         return a
-    return a + b
+    return _arith(lax.add, a, b)
+
+
+def _arith(lax_fun, a, b):
+    """``a op b`` for scalar operands, at least one traced: the ``lax`` primitive bound
+    directly where both are traced scalars of one floating dtype, or one is and the other a
+    Python float (weakly typed: it takes that dtype): the equation ``jnp``'s operator would
+    record, without its jitted promotion wrapper around each of the scalar program's
+    thousands of operations.  Anything else goes through the operator."""
+    if _is_const(a):
+        ref, other = b, a
+    else:
+        ref, other = a, b
+    if ref.shape == () and jnp.issubdtype(ref.dtype, jnp.floating):
+        if type(other) is float or (not _is_const(other) and other.shape == () and other.dtype == ref.dtype):
+            return lax_fun(a, b)
+    return _OPERATORS[lax_fun](a, b)
 
 
 def _sub(a, b):
@@ -69,7 +86,7 @@ def _sub(a, b):
             return a
     elif _is_const(a) and a == 0:
         return -b
-    return a - b
+    return _arith(lax.sub, a, b)
 
 
 def _mul(a, b):
@@ -89,7 +106,7 @@ def _mul(a, b):
             return a
         if b == -1:
             return -a
-    return a * b
+    return _arith(lax.mul, a, b)
 
 
 def _div(a, b):
@@ -100,11 +117,11 @@ def _div(a, b):
             return a
     elif _is_const(a) and a == 0:
         return 0.0
-    return a / b
+    return _arith(lax.div, a, b)
 
 
 def _neg(a):
-    return -a
+    return lax.neg(a) if not _is_const(a) and jnp.issubdtype(a.dtype, jnp.floating) else -a
 
 
 def _integer_pow(a, y):
@@ -115,7 +132,7 @@ def _integer_pow(a, y):
     if y == 1:
         return a
     if y == 2:
-        return a * a
+        return _mul(a, a)
     return lax.integer_pow(a, y)
 
 
@@ -211,6 +228,9 @@ def _fold_sum(items):
     for x in items:
         total = _add(total, x)
     return total
+
+
+_OPERATORS = {lax.add: operator.add, lax.sub: operator.sub, lax.mul: operator.mul, lax.div: operator.truediv}
 
 
 # --- structural primitives on object arrays -------------------------------------------
