@@ -64,8 +64,8 @@ def _add(a, b):
 
 def _arith(lax_fun, a, b):
     """``a op b`` for scalar operands, at least one traced: the ``lax`` primitive bound
-    directly where both are traced scalars of one floating dtype, or one is and the other a
-    Python float (weakly typed: it takes that dtype): the equation ``jnp``'s operator would
+    directly where both are traced scalars of one floating dtype, or one is of the default
+    float dtype and the other a Python float: the equation ``jnp``'s operator would
     record, without its jitted promotion wrapper around each of the scalar program's
     thousands of operations.  Anything else goes through the operator."""
     if _is_const(a):
@@ -73,7 +73,9 @@ def _arith(lax_fun, a, b):
     else:
         ref, other = a, b
     if ref.shape == () and jnp.issubdtype(ref.dtype, jnp.floating):
-        if type(other) is float or (not _is_const(other) and other.shape == () and other.dtype == ref.dtype):
+        if type(other) is float and ref.dtype == jnp.result_type(float):  # lax makes other that dtype
+            return lax_fun(a, b)
+        if not _is_const(other) and other.shape == () and other.dtype == ref.dtype:
             return lax_fun(a, b)
     return _OPERATORS[lax_fun](a, b)
 

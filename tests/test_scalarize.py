@@ -1,5 +1,7 @@
 """The scalarized hot loop equals the original functions; the helpers it relies on."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,6 +71,26 @@ def test_operation_limit_and_unsupported_primitive_fall_back():
     with pytest.warns(UserWarning, match="cumsum"):
         out = scalarize(jnp.cumsum)(x)
     np.testing.assert_allclose(np.asarray(out), np.cumsum(np.asarray(x)), rtol=1e-15)
+
+
+def test_mixed_dtype_arithmetic_is_exact():
+    """The scalar program's arithmetic takes the types ``jnp`` would: float64 and float32
+    values with Python floats and each other, integers and booleans (these through the
+    operators), so every output equals the plain function's bit for bit."""
+
+    def f(x, y, n, flag):
+        a = x * 2.5 + y[0] - 1.5 / x - x * x
+        b = (n * 3 - n).astype(jnp.float64) / x + jnp.where(flag, -x, x**3)
+        return a, b, y * 0.5 - y[1] * y, n + 1
+
+    args = (jnp.array([0.3, -1.7, 2.9]), jnp.array([1.25, -0.5], jnp.float32), jnp.array([3, -4, 7], jnp.int32),
+            jnp.array([True, False, True]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # scalarized, not the plain function's fallback
+        outs = jax.jit(scalarize(f))(*args)
+    for got, want in zip(outs, jax.jit(f)(*args)):
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 def test_unrolled_solve_pivots():
