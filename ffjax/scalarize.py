@@ -51,17 +51,6 @@ def _is_const(x) -> bool:
 # --- scalar operations with constant folding ------------------------------------------
 
 
-def _add(a, b):
-    if _is_const(a):
-        if _is_const(b):
-            return a + b
-        if a == 0:
-            return b
-    elif _is_const(b) and b == 0:
-        return a
-    return _arith(lax.add, a, b)
-
-
 def _arith(lax_fun, a, b):
     """``a op b`` for scalar operands, at least one traced: the ``lax`` primitive bound
     directly where both are traced scalars of one floating dtype, or one is of the default
@@ -78,6 +67,20 @@ def _arith(lax_fun, a, b):
         if not _is_const(other) and other.shape == () and other.dtype == ref.dtype:
             return lax_fun(a, b)
     return _OPERATORS[lax_fun](a, b)
+
+
+_OPERATORS = {lax.add: operator.add, lax.sub: operator.sub, lax.mul: operator.mul, lax.div: operator.truediv}
+
+
+def _add(a, b):
+    if _is_const(a):
+        if _is_const(b):
+            return a + b
+        if a == 0:
+            return b
+    elif _is_const(b) and b == 0:
+        return a
+    return _arith(lax.add, a, b)
 
 
 def _sub(a, b):
@@ -230,9 +233,6 @@ def _fold_sum(items):
     for x in items:
         total = _add(total, x)
     return total
-
-
-_OPERATORS = {lax.add: operator.add, lax.sub: operator.sub, lax.mul: operator.mul, lax.div: operator.truediv}
 
 
 # --- structural primitives on object arrays -------------------------------------------
