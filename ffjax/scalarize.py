@@ -90,7 +90,7 @@ def _sub(a, b):
         if b == 0:
             return a
     elif _is_const(a) and a == 0:
-        return -b
+        return _neg(b)
     return _arith(lax.sub, a, b)
 
 
@@ -103,14 +103,14 @@ def _mul(a, b):
         if a == 1:
             return b
         if a == -1:
-            return -b
+            return _neg(b)
     elif _is_const(b):
         if b == 0:
             return 0.0
         if b == 1:
             return a
         if b == -1:
-            return -a
+            return _neg(a)
     return _arith(lax.mul, a, b)
 
 
@@ -357,7 +357,7 @@ _ELEMENTWISE = {
     "expm1": _unary(math.expm1, lax.expm1),
     "abs": _unary(abs, lax.abs),
     "sign": _unary(lambda a: float(np.sign(a)), lax.sign),
-    "square": _unary(lambda a: a * a, lambda a: a * a),
+    "square": _unary(lambda a: a * a, lambda a: _mul(a, a)),
     "eq": _compare(lambda a, b: a == b, lax.eq),
     "ne": _compare(lambda a, b: a != b, lax.ne),
     "lt": _compare(lambda a, b: a < b, lax.lt),
