@@ -1,3 +1,4 @@
+import contextlib
 import os
 
 import pytest
@@ -30,15 +31,32 @@ jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-@pytest.fixture(scope="module")
-def no_persistent_cache_writes():
-    """Compile in memory only while a module's tests run.  jax 0.10.2 (CPU) segfaulted
-    twice inside its persistent-cache write (``compilation_cache.put_executable_and_time``)
-    of the collocation stage's executables.  No subprocess reads these programs, so the
-    files that compile the largest ones write no entries.  (The straight lines of
-    ``tests/test_reference.py``, whose compilation (lemur4) or cache write (planar2, once)
-    segfaulted in workers, are compiled in child processes.)"""
+@contextlib.contextmanager
+def persistent_cache_writes_off():
+    """Compile in memory only inside the block.  jax 0.10.2 (CPU) has aborted or segfaulted
+    inside its persistent-cache write (``compilation_cache.put_executable_and_time``) in
+    long-lived workers: twice for the collocation stage's executables, once (2026-12-21,
+    a clean clone) for notebook 03's homotopy run in the worker's interpreter.  (The
+    straight lines of ``tests/test_reference.py``, whose compilation (lemur4) or cache
+    write (planar2, once) segfaulted in workers, are compiled in child processes.)"""
     previous = jax.config.jax_persistent_cache_min_compile_time_secs
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)  # checked at every write
-    yield
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
+
+
+@pytest.fixture(scope="module")
+def no_persistent_cache_writes():
+    """No cache writes while a module's tests run: no subprocess reads the programs of the
+    files that compile the largest ones (``persistent_cache_writes_off``)."""
+    with persistent_cache_writes_off():
+        yield
+
+
+@pytest.fixture
+def no_cache_writes_in_this_test():
+    """``persistent_cache_writes_off`` for one test."""
+    with persistent_cache_writes_off():
+        yield

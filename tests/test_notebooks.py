@@ -33,9 +33,12 @@ def test_all_four_notebooks_exist():
     assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04"]
 
 
-def _run_in_this_process(path, tmp_path, monkeypatch):
+def _run_in_this_process(path, tmp_path, monkeypatch, request):
     import matplotlib.pyplot as plt
 
+    # Programs the test files did not compile stay in memory: a cache write here aborted a
+    # worker (notebook 03, 2026-12-21); nothing else reads them.
+    request.getfixturevalue("no_cache_writes_in_this_test")
     monkeypatch.setenv("FFJAX_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("FFJAX_NOTEBOOK_OUT", str(tmp_path))
     monkeypatch.chdir(tmp_path)
@@ -55,9 +58,9 @@ def _run_in_a_subprocess(path, tmp_path):
 
 @pytest.mark.parametrize("path", [pytest.param(p, id=p.stem, marks=pytest.mark.xdist_group(GROUPS.get(p.stem[:2], "notebooks")))
                                   for p in NOTEBOOKS])
-def test_notebook_runs(path, tmp_path, monkeypatch):
+def test_notebook_runs(path, tmp_path, monkeypatch, request):
     if path.stem[:2] in IN_PROCESS:
-        _run_in_this_process(path, tmp_path, monkeypatch)
+        _run_in_this_process(path, tmp_path, monkeypatch, request)
     else:
         _run_in_a_subprocess(path, tmp_path)
     assert list(tmp_path.glob("*.png")), "the notebook saved no figure"
