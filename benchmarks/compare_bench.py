@@ -1,6 +1,6 @@
 """ffjax against scipy.integrate.solve_bvp and CasADi + IPOPT on the same planar2 pairs (CPU).
 
-    PYTHONPATH=. .venv/bin/python benchmarks/compare_bench.py [--sizes 1 10 100] [--competitor-pairs 30]
+    PYTHONPATH=. .venv/bin/python benchmarks/compare_bench.py [--sizes 1 10 100 1000] [--robust-sizes 100 1000] [--competitor-pairs 100]
 
 Pairs: the first random planar2 pairs (``ffjax.study.random_pairs``, seed 0, 1, ...) whose
 straight line is regular (``benchmarks/solve_bench.py: regular_pairs``): every method starts
@@ -8,8 +8,11 @@ from the straight line, so pairs without one are left out here (about 1 in 6; ff
 solves them by continuation, see the README study table).  Each method runs in its own
 subprocess (peak RSS per method from ``getrusage``):
 
-* ``ffjax``: ``benchmarks/ffjax_staged.py`` (the stages of ``ffjax.solve``, robust mode
-  off, 200 RK4 steps), per batch size: first call (compile + run), then two timed runs.
+* ``ffjax``: ``benchmarks/ffjax_staged.py`` (the stages of ``ffjax.solve``, 200 RK4
+  steps, one CPU device per core and one OpenBLAS thread, as the command line runs), per
+  batch size: first call (compile + run), then two timed runs (one from 1,000 pairs);
+  the fast path alone (robust mode off) at ``--sizes``, the default solver (robust mode
+  on, as ``ffjax study``) at ``--robust-sizes`` (default: the largest size).
 * ``scipy``: ``benchmarks/scipy_bvp.py`` (solve_bvp, tol 1e-6, on ffjax's jitted necessary
   conditions), one pair at a time.
 * ``casadi``: ``benchmarks/casadi_collocation.py`` (Hermite-Simpson, 100 intervals, IPOPT,
@@ -47,24 +50,25 @@ def _rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def work_ffjax(pairs, batch, steps, repeats):
+def work_ffjax(pairs, batch, steps, repeats, robust=False):
     from ffjax_staged import timed_solve
 
     from ffjax import solution as fs
     from ffjax.system import planar2
 
-    cfg = fs.SingleShooting(steps=steps, robust=False)
+    cfg = fs.SingleShooting(steps=steps, robust=robust)
     sub = pairs[:batch]
     runs = []
     for _ in range(1 + repeats):
         out, tm = timed_solve(planar2(), sub[:, :2], sub[:, 2:], 4.0, cfg)
         runs.append(tm)
     run_s = [r["total"] for r in runs[1:]]
-    return dict(method="ffjax", batch=batch, steps=steps, first_call_s=runs[0]["total"],
+    return dict(method="ffjax", batch=batch, steps=steps, robust=robust, devices=jax.device_count(), first_call_s=runs[0]["total"],
                 compile_s=runs[0]["total"] - min(run_s), run_s=run_s, stages_first=runs[0], stages_run=runs[-1],
                 per_pair_s=min(run_s) / batch, pairs_per_s=batch / min(run_s),
                 converged=int(out["converged"].sum()), max_shoot_iterations=int(out["shoot_iterations"].max()),
                 median_shoot_iterations=float(np.median(out["shoot_iterations"])),
+                n_continuation=out["n_continuation"],
                 cost_optimal=out["cost_optimal"].tolist(), cost_straight=out["cost_straight"].tolist())
 
 
@@ -117,6 +121,7 @@ def work_casadi(pairs, n, intervals):
         t_guess = time.perf_counter() - t1
         r = col.solve(x0, p[2:], w0)
         r.pop("w")
+        r.pop("lam_g", None)  # the NLP multipliers (3,019 per pair): not kept in the results
         r.update(guess_s=t_guess, wall_s=time.perf_counter() - t1)
         recs.append(r)
     total = time.perf_counter() - t0
@@ -128,15 +133,19 @@ def work_casadi(pairs, n, intervals):
 
 def worker(args):
     pairs = np.load(args.pairs)
+    from ffjax.cli import cpu_devices, serial_lapack
+
+    serial_lapack()  # every method: CPU decompositions on one OpenBLAS thread, as the command line runs
     if args.method == "ffjax":
-        r = work_ffjax(pairs, args.batch, args.steps, args.repeats)
+        cpu_devices()  # as `ffjax study` runs: one CPU device per core (before jax starts its backend)
+        r = work_ffjax(pairs, args.batch, args.steps, args.repeats, args.robust)
     elif args.method == "scipy":
         r = work_scipy(pairs, args.n)
     else:
         r = work_casadi(pairs, args.n, args.intervals)
     r["peak_rss_gib"] = _rss_gib()
     with open(args.out, "w") as fh:
-        json.dump(r, fh, indent=2, default=float)
+        json.dump(r, fh, indent=2, default=_jsonable)
 
 
 def run_worker(extra, tag, tmp):
@@ -148,6 +157,16 @@ def run_worker(extra, tag, tmp):
         r = json.load(fh)
     print(json.dumps({k: v for k, v in r.items() if k not in ("cost_optimal", "cost_straight", "per_pair")}), flush=True)
     return r
+
+
+# Costs further apart than this (relative) are another extremal of the same pair, not the
+# same one solved less accurately (the methods agree to about 1e-7 where they meet).
+ANOTHER_EXTREMUM = 1e-3
+
+
+def _jsonable(o):
+    """numpy / jax scalars and arrays in the records (json.dump's ``default``)."""
+    return o.tolist() if hasattr(o, "tolist") else float(o)
 
 
 def rel(a, b):
@@ -166,6 +185,9 @@ def main():
     ap.add_argument("--intervals", type=int, default=100)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100])
+    ap.add_argument("--robust", action="store_true", help="worker: the default solver (robust mode on)")
+    ap.add_argument("--robust-sizes", type=int, nargs="*", default=None,
+                    help="batch sizes solved again with the default solver (robust mode on, as `ffjax study`); default: the largest size")
     ap.add_argument("--competitor-pairs", type=int, default=30)
     ap.add_argument("--tag", default="cpu")
     ap.add_argument("--reuse", action="store_true", help="reuse competitor results of an earlier run (same pairs)")
@@ -194,7 +216,7 @@ def main():
 
     def save():
         with open(out_json, "w") as fh:
-            json.dump(res, fh, indent=2, default=float)
+            json.dump(res, fh, indent=2, default=_jsonable)
         if any(m["method"] == "ffjax" for m in res["methods"]):
             write_markdown(res)
 
@@ -212,31 +234,37 @@ def main():
     res["methods"].append(reuse("casadi") or run_worker(["--method", "casadi", "--pairs", pf, "--n", str(k),
                                                           "--intervals", str(args.intervals)], "casadi", tmp))
     save()
-    for b in args.sizes:
+    robust_sizes = [max(args.sizes)] if args.robust_sizes is None else args.robust_sizes
+    for b, robust in [(b, False) for b in args.sizes] + [(b, True) for b in robust_sizes]:
         res["methods"].append(run_worker(["--method", "ffjax", "--pairs", pf, "--batch", str(b), "--steps", str(args.steps),
-                                          "--repeats", str(args.repeats if b < 1000 else 1)], f"ffjax{b}", tmp))
+                                          "--repeats", str(args.repeats if b < 1000 else 1)] + (["--robust"] if robust else []),
+                                         f"ffjax{b}" + ("_robust" if robust else ""), tmp))
         save()
 
 
 def write_markdown(res):
     ms = res["methods"]
     ff = [m for m in ms if m["method"] == "ffjax"]
-    big = max(ff, key=lambda m: m["batch"])
+    big = max(ff, key=lambda m: (m["batch"], m.get("robust", False)))  # the default solver where it ran
     ref = np.array([np.nan if c is None else c for c in big["cost_optimal"]])
     lines = [f"# ffjax vs solve_bvp vs CasADi + IPOPT, planar2, T = 4 s", "",
              f"{res['date']}, {res['machine']}, Python {res['python']}, jax {res['jax']}, float64.  Command: `{res['command']}`.", "",
              "Same regular planar2 pairs for every method (straight line regular); times include each method's "
              "straight-line reference and guess; compile/setup apart.  Cost agreement: max relative difference "
-             f"from ffjax's cost_optimal (batch {big['batch']}, 200 RK4 steps) over the pairs both converged.", "",
+             f"from ffjax's cost_optimal (batch {big['batch']}{', default solver' if big.get('robust') else ''}, "
+             f"{big['steps']} RK4 steps) over the pairs both converged to the same extremal (costs within "
+             f"{ANOTHER_EXTREMUM:g} relative; the pairs further apart, at another extremal, are counted).", "",
              "Run s per pair: mean over all pairs (failures included); in brackets the spread of the ffjax repeats, "
              "or the median per pair of a competitor.",
              "",
-             f"| method | pairs | converged | setup / compile s | run s per pair | pairs/s | ffjax batch-{big['batch']} pairs/s ÷ this | max rel. cost diff vs ffjax | peak RSS GiB |",
+             f"| method | pairs | converged | setup / compile s | run s per pair | pairs/s | ffjax batch-{big['batch']}{' default' if big.get('robust') else ''} pairs/s ÷ this | max rel. cost diff vs ffjax | peak RSS GiB |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     best = big["pairs_per_s"]
     for m in ms:
         if m["method"] == "ffjax":
-            name = f"ffjax, batch {m['batch']}"
+            name = f"ffjax, batch {m['batch']}, " + ("default solver (robust mode on)" if m.get("robust") else "fast path only")
+            if m.get("devices", 1) > 1:
+                name += f", {m['devices']} CPU devices"
             n, setup = m["batch"], m["compile_s"]
             spread = f" ({min(m['run_s']) / m['batch']:.4g}-{max(m['run_s']) / m['batch']:.4g})"
         else:
@@ -244,18 +272,20 @@ def write_markdown(res):
                     "casadi_ipopt_hermite_simpson": f"CasADi + IPOPT, Hermite-Simpson {m.get('intervals')} intervals"}[m["method"]]
             n, setup = m["n"], m["setup_s"]
             spread = f" (median {np.median([p['wall_s'] for p in m['per_pair']]):.3g})"
-        cs = [c for c in m["cost_optimal"]]
-        d = [rel(c, ref[i]) for i, c in enumerate(cs[: len(ref)]) if c is not None]
-        d = [x for x in d if x is not None]
+        d = [rel(c, ref[i]) for i, c in enumerate(m["cost_optimal"][: len(ref)]) if c is not None]
+        d = np.array([x for x in d if x is not None])
+        same, other = d[d <= ANOTHER_EXTREMUM], int(np.sum(d > ANOTHER_EXTREMUM))
+        diff = f"{same.max() if same.size else float('nan'):.2g}" + (f" ({other} at another extremal)" if other else "")
         lines.append(f"| {name} | {n} | {m['converged']} | {setup:.1f} | {m['per_pair_s']:.4g}{spread} | {m['pairs_per_s']:.3g} | "
-                     f"{best / m['pairs_per_s']:.3g} | {max(d) if d else float('nan'):.2g} | {m['peak_rss_gib']:.2f} |")
+                     f"{best / m['pairs_per_s']:.3g} | {diff} | {m['peak_rss_gib']:.2f} |")
     lines += ["", "ffjax stage split (last timed run, s):", "",
-              "| batch | host (IK, checks) | prepare (straight line + guess) | shoot | finalize | total | max / median LM iterations |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "| batch | solver | host (IK, checks) | prepare (straight line + guess) | shoot | continuation | finalize | total | max / median LM iterations (fast path) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m in ff:
         s = m["stages_run"]
-        lines.append(f"| {m['batch']} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
-                     f"{m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
+        solver = f"default ({m.get('n_continuation', 0)} lanes continued)" if m.get("robust") else "fast path"
+        lines.append(f"| {m['batch']} | {solver} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s.get('continuation', 0.0):.3g} | "
+                     f"{s['finalize']:.3g} | {s['total']:.3g} | {m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
     notes = os.path.join(RESULTS, "compare_notes.md")  # hand-written reading of the numbers
     if os.path.exists(notes):
         with open(notes) as fh:
