@@ -33,14 +33,19 @@ def test_all_four_notebooks_exist():
     assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04"]
 
 
+def _quick_env(tmp_path) -> dict:
+    """The notebooks' quick sizes, their figures written to ``tmp_path``."""
+    return {"FFJAX_NOTEBOOK_QUICK": "1", "FFJAX_NOTEBOOK_OUT": str(tmp_path)}
+
+
 def _run_in_this_process(path, tmp_path, monkeypatch, request):
     import matplotlib.pyplot as plt
 
     # Programs the test files did not compile stay in memory: a cache write here aborted a
     # worker (notebook 03, 2026-12-21); nothing else reads them.
     request.getfixturevalue("no_cache_writes_in_this_test")
-    monkeypatch.setenv("FFJAX_NOTEBOOK_QUICK", "1")
-    monkeypatch.setenv("FFJAX_NOTEBOOK_OUT", str(tmp_path))
+    for name, value in _quick_env(tmp_path).items():
+        monkeypatch.setenv(name, value)
     monkeypatch.chdir(tmp_path)
     matplotlib.use("Agg")
     try:
@@ -50,7 +55,7 @@ def _run_in_this_process(path, tmp_path, monkeypatch, request):
 
 
 def _run_in_a_subprocess(path, tmp_path):
-    env = dict(os.environ, FFJAX_NOTEBOOK_QUICK="1", FFJAX_NOTEBOOK_OUT=str(tmp_path), MPLBACKEND="Agg",
+    env = dict(os.environ, **_quick_env(tmp_path), MPLBACKEND="Agg",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.run([sys.executable, str(path)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
