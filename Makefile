@@ -25,7 +25,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/solve_bench.py
 
-# ffjax vs scipy solve_bvp vs CasADi + IPOPT on the same planar2 pairs (issue 7; CPU, ~25 min).
+# ffjax vs scipy solve_bvp vs CasADi + IPOPT on the same planar2 pairs (issue 7; CPU, about an hour).
 bench-compare: $(STAMP)
 	$(VENV)/bin/python -m pip install -q -c constraints.txt -e ".[bench]"
 	PYTHONPATH=. $(VENV)/bin/python benchmarks/compare_bench.py --sizes 1 10 100 1000 --robust-sizes 100 1000 --competitor-pairs 100
