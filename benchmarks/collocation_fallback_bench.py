@@ -60,7 +60,8 @@ def main():
     for k, rec in zip(args.pairs, recs):
         ref = casadi[k]
         rel = abs(rec["cost_optimal"] - ref) / ref if rec["converged"] and ref else None
-        print(f"  pair {k}: converged {rec['converged']}, path {rec['path']}, residual {rec['residual']:.2g}, "
+        residual = "non-finite" if rec["residual"] is None else f"{rec['residual']:.2g}"  # to_dicts: None if not finite
+        print(f"  pair {k}: converged {rec['converged']}, path {rec['path']}, residual {residual}, "
               f"cost {rec['cost_optimal']}, CasADi {ref}, relative difference {rel}")
 
 
