@@ -214,7 +214,7 @@ def cmd_study(args) -> int:
     args.steps = args.steps or fs.default_steps(preset(args.system))
     summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
                         out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps,
-                        robust=not args.no_robust, part=part)
+                        robust=not args.no_robust, fallback=not args.no_fallback, part=part)
     print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
@@ -294,7 +294,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="RK4 steps (default 200 planar, 400 spatial)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-robust", action="store_true", help="skip the continuation retry of failed pairs")
+    p.add_argument("--no-robust", action="store_true", help="single shooting only: no continuation or collocation retry of failed pairs")
+    p.add_argument("--no-fallback", action="store_true",
+                   help="no collocation stage for the pairs that single shooting and the continuation miss (planar "
+                        "systems: faster large studies, fewer converged pairs)")
     p.add_argument("--distributed", action="store_true",
                    help="one of several processes (hosts) sharing --out, placed by jax.distributed.initialize(): "
                         "each solves its share of the chunks on its own devices, the last to finish merges")

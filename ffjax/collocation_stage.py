@@ -1,9 +1,10 @@
 """The last robust stage of ``ffjax.solve``: direct collocation, then graded multiple shooting.
 
 For the pairs that single shooting from the straight line and the continuation in the goal
-cannot do (with ``SingleShooting.collocation = "fallback"``: planar2 pairs whose straight
-line is dynamically singular), and for every pair of a spatial system (``"spatial"``, the
-default: the straight-line costate guess diverges on lemur4, spec §6):
+cannot do (``SingleShooting.collocation = "fallback"``, the default: on planar2 most pairs
+whose straight line is dynamically singular and a few regular ones), and for every pair of
+a spatial system (the straight-line costate guess diverges on lemur4, spec §6).  Its
+options are the system's (``default_stage``) unless the solve gives them:
 
 1. the Hermite-Simpson collocation (:mod:`ffjax.collocation`) from the straight line;
    for a singular straight line, from the straight line to the farthest regular point on
@@ -161,6 +162,25 @@ class CollocationStage:
             raise ValueError(f"CollocationStage.start_tol must be > 0, got {self.start_tol!r}")
         if not 0.0 < self.miss_fraction <= 1.0:
             raise ValueError(f"CollocationStage.miss_fraction must be in (0, 1], got {self.miss_fraction!r}")
+
+
+# The stage of a planar system (``default_stage``): its pairs come to the stage only where
+# single shooting and the continuation failed (``SingleShooting.collocation = "fallback"``),
+# and its dynamics are smooth enough for a coarse mesh and one segment: on the five
+# regular pairs of 100 that the default missed (2026-12-21, 2-core CPU) the SQP on 25
+# intervals reached the 100-interval extremals to 1e-8 (mesh error 1e-6 to 2e-5) and single
+# shooting from its costates converged in 2-3 iterations; the stage took 25.8-37.6 s
+# compiled for the five against 75.6 s with the defaults (100 intervals, 40 segments).
+PLANAR_INTERVALS, PLANAR_SEGMENTS = 25, 1
+
+
+def default_stage(system) -> CollocationStage:
+    """The stage's options where the solve gives none (``SingleShooting.collocation_stage =
+    None``): ``CollocationStage()`` (tuned on lemur4) for a spatial system, a 25-interval
+    SQP and one shooting segment for a planar one."""
+    if system.planar:
+        return CollocationStage(collocation=co.Collocation(intervals=PLANAR_INTERVALS), segments=PLANAR_SEGMENTS)
+    return CollocationStage()
 
 
 def _near_kkt(stage: CollocationStage, res: co.CollocationResult) -> bool:

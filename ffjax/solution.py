@@ -24,8 +24,8 @@ path that converged is recorded.
 Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
 collocation from the straight line, its multipliers as costates, then multiple shooting on
 nodes graded by the flow's growth rate; every pair of a spatial system goes there directly
-(the straight-line costate guess diverges on lemur4, spec §6), and with ``"fallback"`` also
-the pairs the two stages above miss.  Its lanes are recorded segment by segment from their
+(the straight-line costate guess diverges on lemur4, spec §6), and with ``"fallback"`` (the
+default) also the pairs the two stages above miss.  Its lanes are recorded segment by segment from their
 nodes (:func:`extremal_record` with ``y_nodes``).
 
 Beyond the paper's problem (a goal velocity, an initial velocity, a satellite wrench): the
@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffjax import ocp, openloop, shooting
-from ffjax.collocation_stage import CollocationStage, solve_by_collocation, with_mesh
+from ffjax.collocation_stage import CollocationStage, default_stage, solve_by_collocation, with_mesh
 from ffjax.constant import Constant
 from ffjax.devices import mesh_size, over_devices, pairs_mesh, spread
 from ffjax.guess import linear_adjoint_guess
@@ -102,16 +102,23 @@ class SingleShooting:
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
     # Which pairs go through direct collocation and graded multiple shooting
     # (ffjax.collocation_stage): "spatial": every pair of a spatial system, instead of the
-    # straight-line guess, which diverges there (spec §6); "fallback": those and also the
-    # pairs that single shooting and the continuation miss (singular straight lines);
-    # "never".  On lemur4, steps must resolve the fast swing: use 400 (README).
-    collocation: str = "spatial"
-    collocation_stage: CollocationStage = CollocationStage()
+    # straight-line guess, which diverges there (spec §6); "fallback" (the default): those
+    # and also the pairs that single shooting and the continuation miss (most singular
+    # straight lines, a few regular ones); "never".  On lemur4, steps must resolve the fast
+    # swing: use 400 (README).
+    collocation: str = "fallback"
+    # The stage's options; None: ``collocation_stage.default_stage`` of the system (a
+    # coarse mesh and one segment for a planar system, the lemur4-tuned defaults otherwise).
+    collocation_stage: CollocationStage | None = None
 
     def __post_init__(self):
         group = self.continuation_group
         if not (group is None or group == "auto" or (isinstance(group, int) and not isinstance(group, bool) and group >= 1)):
             raise ValueError(f"SingleShooting.continuation_group must be an integer >= 1, None or 'auto', got {group!r}")
+        if self.collocation not in ("spatial", "fallback", "never"):
+            raise ValueError(f"SingleShooting.collocation must be 'spatial', 'fallback' or 'never', got {self.collocation!r}")
+        if not (self.collocation_stage is None or isinstance(self.collocation_stage, CollocationStage)):
+            raise TypeError(f"SingleShooting.collocation_stage must be a CollocationStage or None, got {self.collocation_stage!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -211,6 +218,13 @@ class _Static:
     config: SingleShooting
     wrench: object = ocp.no_wrench
     mesh: jax.sharding.Mesh | None = None  # the batch's devices (:mod:`ffjax.devices`)
+
+    def __post_init__(self):
+        # The system's collocation stage where the options give none: every stage reads
+        # ``config.collocation_stage``, and the resolved options are the compile-time key.
+        if self.config.collocation_stage is None:
+            stage = default_stage(self.system.value)
+            object.__setattr__(self, "config", dataclasses.replace(self.config, collocation_stage=stage))
 
     def problem(self, x0, goal, goal_velocity=None, duration=None) -> ocp.Problem:
         return make_problem(self.system.value, x0, goal, self.duration if duration is None else duration, self.cost,
@@ -505,10 +519,7 @@ def _collocation_first(static: _Static) -> bool:
 def collocates_every_pair(system: System, config: SingleShooting) -> bool:
     """Whether every pair goes to the collocation stage first (a spatial system): its
     pairs are then solved one after another on one device."""
-    mode = config.collocation
-    if mode not in ("spatial", "fallback", "never"):
-        raise ValueError(f"SingleShooting.collocation must be 'spatial', 'fallback' or 'never', got {mode!r}")
-    return mode != "never" and not system.planar
+    return config.collocation != "never" and not system.planar
 
 
 def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:

@@ -140,6 +140,7 @@ def summarize(rows: list[dict], system_name: str, wall_s: float, first_chunk_s: 
         # (kept in the statistics; a multi-start would look for a better one).
         n_worse_than_straight=int(np.sum(red < 0)),
         n_robust_path=sum(r["path"] == "continuation" for r in rows),
+        n_collocation_path=sum(r["path"] == "collocation" for r in rows),
         n_solved_this_run=n_solved, wall_s=wall_s,
         pairs_per_s=n_solved / wall_s if wall_s > 0 and n_solved else None, first_chunk_s=first_chunk_s,
         devices=[str(d) for d in jax.local_devices()],
@@ -186,11 +187,15 @@ def _drop_partial_row(path: str) -> None:
 
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
               chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True,
-              part: tuple[int, int] = (0, 1)) -> dict:
+              fallback: bool = True, part: tuple[int, int] = (0, 1)) -> dict:
     """The study of spec §5.  ``part = (p, P)``: this process is process ``p`` of ``P``
     (``ffjax study --distributed``): it solves the chunks ``c`` with ``c % P == p`` into
     ``results.part-p-of-P.csv``, and the process that finds every part complete writes
-    ``results.csv``, the summary and the figures (the same files as one process writes)."""
+    ``results.csv``, the summary and the figures (the same files as one process writes).
+    ``robust``: the continuation and the collocation stage for the pairs single shooting
+    misses; ``fallback = False`` keeps the continuation alone (``ffjax study --no-fallback``:
+    the stage solves its pairs one after another, on planar2 a few seconds each after about
+    5 min of compilation)."""
     system = preset(system_name)
     if (n is None) == (pairs_file is None):
         raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
@@ -198,8 +203,11 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
         raise ValueError(f"process {part[0]} of {part[1]}: needs 0 <= process < processes")
     pairs = random_pairs(system_name, n, seed) if pairs_file is None else read_pairs(pairs_file, system)
     chunk = max(1, min(chunk, len(pairs)))
-    config = fs.SingleShooting(steps=steps, robust=robust)
+    # Without the robust mode single shooting alone (a spatial system still starts from its
+    # collocation stage): no continuation and no collocation retry of a failed pair.
+    config = fs.SingleShooting(steps=steps, robust=robust, collocation="fallback" if robust and fallback else "spatial")
     meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None, robust=robust,
+                collocation=config.collocation,
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
                 pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)),
                 pairs_sha256=hashlib.sha256(np.ascontiguousarray(pairs, dtype="<f8").tobytes()).hexdigest())
@@ -223,8 +231,10 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
         except (OSError, json.JSONDecodeError) as err:
             raise ValueError(f"{out}: study.json is missing or corrupt ({err}); refusing to resume") from None
         # The pairs are identified by their digests, not by the file's path: a moved folder
-        # resumes.  (A folder written before ``pairs_sha256`` existed is checked without it.)
-        skip = ({"chunk"} if part[1] == 1 else set()) | {"pairs_file"} | ({"pairs_sha256"} if "pairs_sha256" not in old else set())
+        # resumes.  A folder written before ``pairs_sha256`` or ``collocation`` existed is
+        # checked without them (a planar one of those was solved without the fallback stage).
+        older = {k for k in ("pairs_sha256", "collocation") if k not in old}
+        skip = ({"chunk"} if part[1] == 1 else set()) | {"pairs_file"} | older
         diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k not in skip}
         if old.get("processes", 1) != part[1]:
             diff["processes"] = (old.get("processes", 1), part[1])

@@ -481,3 +481,20 @@ def test_refinement_reasons():
 def test_stage_options_are_checked(field, value):
     with pytest.raises(ValueError, match=f"CollocationStage.{field}"):
         cs.CollocationStage(**{field: value})
+
+
+def test_default_stage_follows_the_system():
+    """Options without a stage get the system's (a coarse mesh and one segment for planar2,
+    the lemur4-tuned defaults for a spatial system); given options are kept."""
+    from ffjax.system import lemur4
+
+    planar = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, fs.SingleShooting()).config.collocation_stage
+    assert planar == cs.default_stage(SYSTEM)
+    assert (planar.collocation.intervals, planar.segments) == (cs.PLANAR_INTERVALS, cs.PLANAR_SEGMENTS)
+    spatial = fs._Static(Constant(lemur4()), 4.0, torque_norm, None, fs.SingleShooting()).config.collocation_stage
+    assert spatial == cs.CollocationStage()
+    assert STATIC.config.collocation_stage is CONFIG.collocation_stage
+    with pytest.raises(TypeError, match="collocation_stage"):
+        fs.SingleShooting(collocation_stage=co.Collocation())
+    with pytest.raises(ValueError, match="collocation must be"):
+        fs.SingleShooting(collocation="always")

@@ -21,7 +21,9 @@ pytestmark = pytest.mark.xdist_group("solver")
 SYSTEM = planar2()
 STARTS = np.array([[0.5, 0.3], [0.5, 0.3], [0.45, 0.7], [0.9, 0.25]])
 GOALS = np.array([[0.8, 0.6], [0.9, 0.7], [0.6, 0.55], [0.75, 0.45]])
-CONFIG = fs.SingleShooting(steps=100, reference_steps=50)
+# Single shooting and the continuation; the collocation stage, which the solve's default
+# adds for the pairs these miss, is tested in tests/test_collocation.py.
+CONFIG = fs.SingleShooting(steps=100, reference_steps=50, collocation="spatial")
 
 
 @pytest.fixture(scope="module")

@@ -67,6 +67,9 @@ def test_unreachable_pair_reported_and_the_rest_solved(uninterrupted):
         assert r["converged"] == "true", r
         assert float(r["residual"]) <= 1e-9
         assert 0.0 < float(r["reduction"]) < 1.0
+    # --no-robust: single shooting alone, recorded (a resume with the fallback stage is refused).
+    with open(os.path.join(uninterrupted, "study.json")) as fh:
+        assert json.load(fh)["collocation"] == "spatial"
 
 
 def test_killed_study_resumes_to_identical_files(pairs_file, uninterrupted, tmp_path):
