@@ -294,7 +294,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="RK4 steps (default 200 planar, 400 spatial)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-robust", action="store_true", help="single shooting only: no continuation or collocation retry of failed pairs")
+    p.add_argument("--no-robust", action="store_true",
+                   help="single shooting only: no continuation or collocation retry of failed pairs")
     p.add_argument("--no-fallback", action="store_true",
                    help="no collocation stage for the pairs that single shooting and the continuation miss (planar "
                         "systems: faster large studies, fewer converged pairs)")

@@ -25,8 +25,8 @@ Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage
 collocation from the straight line, its multipliers as costates, then multiple shooting on
 nodes graded by the flow's growth rate; every pair of a spatial system goes there directly
 (the straight-line costate guess diverges on lemur4, spec §6), and with ``"fallback"`` (the
-default) also the pairs the two stages above miss.  Its lanes are recorded segment by segment from their
-nodes (:func:`extremal_record` with ``y_nodes``).
+default) also the pairs the two stages above miss.  Its lanes are recorded segment by
+segment from their nodes (:func:`extremal_record` with ``y_nodes``).
 
 Beyond the paper's problem (a goal velocity, an initial velocity, a satellite wrench): the
 paper's problem for the same pairs and cost is solved first, then a homotopy in those
@@ -115,10 +115,11 @@ class SingleShooting:
         group = self.continuation_group
         if not (group is None or group == "auto" or (isinstance(group, int) and not isinstance(group, bool) and group >= 1)):
             raise ValueError(f"SingleShooting.continuation_group must be an integer >= 1, None or 'auto', got {group!r}")
-        if self.collocation not in ("spatial", "fallback", "never"):
-            raise ValueError(f"SingleShooting.collocation must be 'spatial', 'fallback' or 'never', got {self.collocation!r}")
-        if not (self.collocation_stage is None or isinstance(self.collocation_stage, CollocationStage)):
-            raise TypeError(f"SingleShooting.collocation_stage must be a CollocationStage or None, got {self.collocation_stage!r}")
+        mode, stage = self.collocation, self.collocation_stage
+        if mode not in ("spatial", "fallback", "never"):
+            raise ValueError(f"SingleShooting.collocation must be 'spatial', 'fallback' or 'never', got {mode!r}")
+        if not (stage is None or isinstance(stage, CollocationStage)):
+            raise TypeError(f"SingleShooting.collocation_stage must be a CollocationStage or None, got {stage!r}")
 
 
 @jax.tree_util.register_dataclass

@@ -15,7 +15,9 @@ rc=${PIPESTATUS[0]}
 [ "$rc" -eq 0 ] && exit 0
 # xdist names a crashed test "path::name@group"; the group suffix is not part of the node id.
 mapfile -t crashed < <(sed -n "s/^worker '[^']*' crashed while running '\(.*\)'$/\1/p" "$log" | sed 's/@[^@]*$//' | sort -u)
-failures=$(grep -cE '^(FAILED|ERROR) ' "$log")
+# A test may be reported once per crash (xdist gives a crashed worker's group to another
+# worker, which can crash in the same test): count each failed test once.
+failures=$(sed -n 's/^\(FAILED\|ERROR\) \([^ ]*\).*/\2/p' "$log" | sed 's/@[^@]*$//' | sort -u | wc -l)
 if [ "${#crashed[@]}" -eq 0 ] || [ "$failures" -ne "${#crashed[@]}" ]; then
     exit "$rc"
 fi
