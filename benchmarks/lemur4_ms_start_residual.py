@@ -60,7 +60,7 @@ def main():
     res, z0, fractions = cs._collocate(x0, jnp.asarray(goal), w0, static, d)
     print("SQP", int(res.result), float(res.cost), int(res.iterations), time.time() - t0, flush=True)
     p = static.problem(x0, jnp.asarray(goal), duration=d)
-    stage = config.collocation_stage
+    stage = static.config.collocation_stage  # the system's stage (the options give none)
     k, n_int = stage.segments, stage.collocation.intervals
     t, x, lam = co.trajectory_samples(p, res, n_int)
     h = DURATION / n_int

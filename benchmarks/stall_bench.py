@@ -41,7 +41,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_file  # noqa: E402
 
 LM = shooting.LevenbergMarquardt
-BASE = fs.SingleShooting()
+# Single shooting and the continuation, whose iterations the check saves (without the
+# collocation fallback, the default since 2026-12-21, whose lanes would add their own).
+BASE = fs.SingleShooting(collocation="spatial")
 ROBUST = BASE.robust_root
 
 
