@@ -8,7 +8,10 @@ At the straight-line guess of the paper case (spec §4; planar2: the README's ex
 with seeded random multipliers, each part of an iteration alone:
 
 * the derivatives (cost, gradient, constraints, Jacobian, Lagrangian Hessian:
-  ``_derivatives``, whose Hessian comes from blocks of single dynamics evaluations at the
+  ``_derivatives``: scalarized point functions at the nodes and midpoints, put together by
+  the chain rule) against the same with the plain dynamics differentiated per interval
+  (the method before 2026-12-21, written out here);
+* its Hessian (blocks of single dynamics evaluations at the
   nodes and midpoints) against the baseline that differenced whole intervals (central
   differences of each interval Lagrangian's gradient, 2 (2 n_x + 3 n_u) gradients of three
   dynamics evaluations per interval; the method before 2026-12-18, written out here);
@@ -49,6 +52,7 @@ from ffjax import ocp  # noqa: E402
 from ffjax import solution as fs  # noqa: E402
 from ffjax.constant import Constant  # noqa: E402
 from ffjax.ik import inverse_kinematics  # noqa: E402
+from ffjax.shooting import value_and_jacobian  # noqa: E402
 from ffjax.system import preset  # noqa: E402
 
 PAIRS = {"planar2": ([0.5, 0.3], [0.8, 0.6]), "lemur4": ([0.8, -0.1, 0.4], [0.8, -0.1, 0.6])}
@@ -75,6 +79,59 @@ def hessian_by_intervals(problem, w, mu, intervals):
 
     hess = jax.vmap(local)(t, v, mu)
     return jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(hess)
+
+
+def derivatives_per_interval(problem, w, mu, nu, intervals):
+    """Baseline: ``_derivatives`` before 2026-12-21, with the plain (unscalarized) dynamics:
+    the Jacobian of each interval's ``[defect, cost]`` by forward mode over its 2 n_x + 3 n_u
+    unknowns (three dynamics evaluations), the Hessian's blocks from separate ``vmap``-s of
+    node Jacobians, midpoint Hessians and node Hessians (central differences of reverse-mode
+    gradients)."""
+    nx, nu_, block, n_ext = co._sizes(problem, intervals)
+    h, t = co._mesh(problem, intervals)
+    idx = co._slices(problem, intervals)
+    v = co._extended(problem, w)[idx]
+
+    def local(tk, vk):
+        def stacked(vv):
+            defect, cost = co._interval(problem, h, tk, vv)
+            return jnp.concatenate([defect, cost[None]])
+
+        val, jac = value_and_jacobian(stacked, vk)
+        return val[:nx], val[nx], jac[:nx], jac[nx]
+
+    defect, cost, jac, grad = jax.vmap(local)(t, v)
+    x, u, um = co.unpack(problem, w, intervals)
+    tn, y_nodes = jnp.arange(intervals + 1) * h, jnp.concatenate([x, u], 1)
+    f, jf = jax.vmap(lambda y, tt: value_and_jacobian(lambda yy: ocp.dynamics(problem, yy[:nx], yy[nx:], tt), y))(
+        y_nodes, tn)
+    xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
+
+    def hessian(y, tt, covector):  # of covector . [f, L], by differences of its reverse-mode gradient
+        return co._hessian_by_differences(jax.grad(lambda yy: jnp.dot(covector, co._point_values(problem, yy, tt))), y)
+
+    cov_m = 4 * h / 6 * jnp.concatenate([-mu, jnp.ones((intervals, 1), w.dtype)], axis=1)
+    grad_m, hess_m = jax.vmap(hessian)(jnp.concatenate([xm, um], 1), t + h / 2, cov_m)
+    c = grad_m[:, :nx]
+    pad = jnp.zeros((1, nx), w.dtype)
+    beta = jnp.concatenate([-h / 6 * mu + h / 8 * c, pad]) + jnp.concatenate([pad, -h / 6 * mu - h / 8 * c])
+    weight = h / 6 * jnp.ones(intervals + 1, w.dtype).at[1:-1].set(2.0)
+    node_blocks = jax.vmap(hessian)(y_nodes, tn, jnp.concatenate([beta, weight[:, None]], axis=1))[1]
+    mj = co._midpoint_jacobian(problem, h, jf, intervals)
+    nodes = jnp.arange(intervals + 1)[:, None] * block + jnp.arange(nx + nu_)[None, :]
+    hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(
+        jnp.einsum("kia,kij,kjb->kab", mj, hess_m, mj))
+    hl = hl.at[nodes[:, :, None], nodes[:, None, :]].add(node_blocks)
+    fin = slice(intervals * block, intervals * block + nx)
+    x_n = co._extended(problem, w)[fin]
+    psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
+    psi, dpsi = psi_fn(x_n), jax.jacfwd(psi_fn)(x_n)
+    hl = hl.at[fin, fin].add(jax.hessian(lambda xx: jnp.dot(nu, psi_fn(xx)))(x_n))
+    g = jnp.zeros(n_ext, w.dtype).at[idx].add(grad)
+    n_def = intervals * nx
+    rows = jnp.arange(n_def).reshape(intervals, nx)
+    a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
+    return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a.at[n_def:, fin].set(dpsi), hl
 
 
 def dense_step(problem, intervals, kappa, g, c, a, hl):
@@ -123,15 +180,20 @@ def main():
     x0 = jnp.asarray(fs.validate_pairs(system, start[None], goal[None], 4.0)[0])
     d = jnp.asarray(4.0, jnp.float64)
     p = static.problem(x0, jnp.asarray(goal), duration=d)
-    w, _ = cs._guess(x0, jnp.asarray(start), jnp.asarray(goal), jnp.asarray(inverse_kinematics(system, goal)), static, d)
+    w, *_ = cs._guess(x0, jnp.asarray(start), jnp.asarray(goal), jnp.asarray(inverse_kinematics(system, goal)), static, d)
     rng = np.random.default_rng(0)
     mu = jnp.asarray(0.1 * rng.normal(size=(n_int, p.n_state)))
     nu = jnp.asarray(0.1 * rng.normal(size=p.n_terminal))
     nx, kappa, reps = p.n_state, co.Collocation().curvature, args.repeats
     rows = {}
 
-    (_, g, c, a, hl), rows["derivatives"] = timed(lambda w, mu, nu: co._derivatives(p, w, mu, nu, n_int), w, mu, nu,
-                                                  repeats=reps)
+    measured, rows["derivatives"] = timed(lambda w, mu, nu: co._derivatives(p, w, mu, nu, n_int), w, mu, nu,
+                                          repeats=reps)
+    before, rows["derivatives_per_interval (baseline)"] = timed(
+        lambda w, mu, nu: derivatives_per_interval(p, w, mu, nu, n_int), w, mu, nu, repeats=reps)
+    rows["derivatives_per_interval (baseline)"]["max_difference_relative"] = max(
+        relative_difference(m, b) for m, b in zip(measured, before))
+    _, g, c, a, hl = measured
     blocks, rows["hessian_by_blocks"] = timed(lambda w, mu: co._lagrangian_hessian(p, w, mu, n_int), w, mu, repeats=reps)
     whole, rows["hessian_by_intervals (baseline)"] = timed(lambda w, mu: hessian_by_intervals(p, w, mu, n_int), w, mu,
                                                            repeats=reps)
@@ -146,6 +208,7 @@ def main():
     rows["newton_step_dense_lu (baseline)"].update(step_difference_relative=relative_difference(dn, dd),
                                                    multiplier_difference_relative=relative_difference(ln, ld))
     ratio = dict(
+        derivatives=rows["derivatives_per_interval (baseline)"]["run_s"] / rows["derivatives"]["run_s"],
         hessian=rows["hessian_by_intervals (baseline)"]["run_s"] / rows["hessian_by_blocks"]["run_s"],
         newton_step=rows["newton_step_dense_lu (baseline)"]["run_s"] / rows["newton_step_null_space"]["run_s"])
     out = dict(system=args.system, intervals=n_int, unknowns=int(g.shape[0]), constraints=int(c.shape[0]),

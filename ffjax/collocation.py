@@ -56,6 +56,7 @@ from jax.scipy.linalg import cho_factor, cho_solve
 
 from ffjax import ocp
 from ffjax.direct import DIRECT_RESULTS
+from ffjax.scalarize import fold
 from ffjax.shooting import value_and_jacobian
 
 Array = jax.Array
@@ -199,23 +200,85 @@ def objective(problem: ocp.Problem, w: Array, intervals: int) -> Array:
 HESSIAN_STEP = 6e-6
 
 
-def _hessian_by_differences(fun, y: Array) -> tuple[Array, Array]:
-    """``(grad fun(y), hessian fun(y))`` of a scalar ``fun``: the Hessian's rows as central
-    differences (``HESSIAN_STEP``) of the reverse-mode gradient at ``y +- eps_i e_i``, all
-    perturbations and the gradient at ``y`` in one ``vmap``, symmetrized."""
+def _point_values(problem: ocp.Problem, y: Array, t) -> Array:
+    """``[f(x, u, t), L(x, u, t)]`` at one point ``y = [x, u]`` (a node or a midpoint)."""
+    nx = problem.n_state
+    x, u = y[:nx], y[nx:]
+    return jnp.concatenate([ocp.dynamics(problem, x, u, t), jnp.reshape(problem.cost(x, u, t, problem.system), (1,))])
+
+
+def _point_jacobian(problem: ocp.Problem, y: Array, t) -> tuple[Array, Array]:
+    """``[f, L]`` at ``y`` and its Jacobian (n_x + 1, n_x + n_u), by forward mode."""
+    return value_and_jacobian(lambda yy: _point_values(problem, yy, t), y)
+
+
+def _point_gradient(problem: ocp.Problem, y: Array, t, covector: Array) -> Array:
+    """``grad_y (covector . [f, L])`` at ``y``, by reverse mode."""
+    return jax.grad(lambda yy: jnp.dot(covector, _point_values(problem, yy, t)))(y)
+
+
+def _pointwise(fun, problem: ocp.Problem):
+    """``fun(problem, ...)`` as a function of the point's arguments alone, scalarized with
+    the system folded in (:func:`ffjax.scalarize.fold`, as the shooting's right-hand side):
+    the collocation's derivatives are these point functions, ``vmap``-ed over the nodes and
+    midpoints and put together by the chain rule.  On planar2 (25 intervals, 2-core CPU,
+    2026-12-21, ``benchmarks/collocation_bench.py``) the SQP's measurement of an iterate
+    (:func:`_derivatives`) took 47 s to compile and 61 ms a call with the plain dynamics
+    differentiated per interval (forward mode over the interval's 26 unknowns), against
+    21 s and 6.4 ms this way; lemur4's point Jacobian and gradient exceed
+    ``scalarize.MAX_OPERATIONS`` and run as the plain functions."""
+    return fold(fun, ocp.lane_free(problem))
+
+
+def _hessian_by_differences(gradient, y: Array) -> tuple[Array, Array]:
+    """``(gradient(y), its Jacobian)``: the Hessian of the scalar function whose gradient is
+    ``gradient``, its rows as central differences (``HESSIAN_STEP``) of the gradient at
+    ``y +- eps_i e_i``, all perturbations and the gradient at ``y`` in one ``vmap``,
+    symmetrized."""
     n = y.shape[0]
     eps = HESSIAN_STEP * jnp.maximum(1.0, jnp.abs(y))
     shifts = jnp.concatenate([jnp.diag(eps), -jnp.diag(eps), jnp.zeros((1, n), y.dtype)])
-    rows = jax.vmap(lambda e: jax.grad(fun)(y + e))(shifts)
+    rows = jax.vmap(lambda e: gradient(y + e))(shifts)
     diff = (rows[:n] - rows[n : 2 * n]) / (2.0 * eps[:, None])
     return rows[2 * n], 0.5 * (diff + diff.T)
 
 
-def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, intervals: int) -> Array:
+def _midpoint_jacobian(problem: ocp.Problem, h, jf: Array, intervals: int) -> Array:
+    """``d(xm_k, um_k) / d[x_k, u_k, um_k, x_{k+1}, u_{k+1}]`` (N, n_x + n_u, 2 n_x + 3 n_u)
+    from the dynamics' Jacobians ``jf`` (N+1, n_x, n_x + n_u) at the nodes, with
+    ``xm = (x_k + x_{k+1}) / 2 + h/8 (f(a) - f(b))``."""
+    nx, nu = problem.n_state, problem.system.n_joints
+    eye_x = jnp.eye(nx, dtype=jf.dtype)
+    d_xm = jnp.concatenate([0.5 * eye_x + h / 8 * jf[:-1, :, :nx], h / 8 * jf[:-1, :, nx:],
+                            jnp.zeros((intervals, nx, nu), jf.dtype), 0.5 * eye_x - h / 8 * jf[1:, :, :nx],
+                            -h / 8 * jf[1:, :, nx:]], axis=2)
+    d_um = jnp.zeros((intervals, nu, 2 * nx + 3 * nu), jf.dtype).at[:, :, nx + nu : nx + 2 * nu].set(jnp.eye(nu))
+    return jnp.concatenate([d_xm, d_um], axis=1)
+
+
+def _collocation_points(problem: ocp.Problem, w: Array, intervals: int) -> tuple[Array, Array, Array]:
+    """``(y, [f, L], d[f, L]/dy)`` at the N+1 nodes, then the N midpoints: ``y = [x, u]``
+    (2N+1, n_x+n_u), the values (2N+1, n_x+1) and Jacobians (2N+1, n_x+1, n_x+n_u); the
+    midpoint states from the Hermite interpolant, ``xm = (x_k + x_{k+1})/2 + h/8 (f_k -
+    f_{k+1})``.  All points' Jacobians in one ``vmap`` (one copy in the program)."""
+    nx = problem.n_state
+    h, t = _mesh(problem, intervals)
+    x, u, um = unpack(problem, w, intervals)
+    tn = jnp.arange(intervals + 1) * h
+    at_nodes = jnp.concatenate([x, u], 1)
+    f = jax.vmap(_pointwise(_point_values, problem))(at_nodes, tn)[:, :nx]
+    xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
+    y = jnp.concatenate([at_nodes, jnp.concatenate([xm, um], 1)])
+    values, jac = jax.vmap(_pointwise(_point_jacobian, problem))(y, jnp.concatenate([tn, t + h / 2]))
+    return y, values, jac
+
+
+def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, intervals: int, points=None) -> Array:
     """The Hessian of ``J + sum_k mu_k^T defect_k`` over the extended unknowns (with
     ``x_0``; psi's term is not in it), put together from Hessians of single dynamics
     evaluations: one block over ``[x_j, u_j]`` per node, one over interval k's slice per
-    interval (its midpoint's, through ``xm``).
+    interval (its midpoint's, through ``xm``).  ``points``: :func:`_collocation_points`
+    at ``w`` where the caller has them.
 
     Interval k's Lagrangian is ``l_a(a) + l_b(b) + G(xm, um_k) + mu_k^T (x_{k+1} - x_k)``
     with ``a = [x_k, u_k]``, ``b = [x_{k+1}, u_{k+1}]``, ``l = h/6 (L - mu_k^T f)`` at the
@@ -226,49 +289,35 @@ def _lagrangian_hessian(problem: ocp.Problem, w: Array, mu: Array, intervals: in
     covector, so the two intervals at a node add into one Hessian there, of
     ``w_j L + beta_j^T f`` (``w_j`` h/6 per adjacent interval).  Each Hessian is of one
     dynamics evaluation in ``n_x + n_u`` unknowns instead of three in the interval's
-    ``2 n_x + 3 n_u``: at lemur4 study pair 0's SQP point (100 intervals, 2-core CPU,
-    2026-12-18) the whole derivatives call took 6.08 s with central differences of the
-    interval Lagrangians' gradients (104 per interval) and 2.10 s this way; against the
+    ``2 n_x + 3 n_u``, all of them (nodes and midpoints) in one ``vmap``: at lemur4 study
+    pair 0's SQP point (100 intervals, 2-core CPU, 2026-12-18) the whole derivatives call
+    took 6.08 s with central differences of the interval Lagrangians' gradients (104 per
+    interval) and 2.10 s this way (before :func:`_pointwise`); against the
     forward-over-reverse Hessian (exact, but 389 s to compile) the two err by at most
     7.8e-8 and 1.4e-7 of its largest entry, both at one stiff diagonal entry (a joint angle
     at a swing node); ``benchmarks/collocation_bench.py``."""
     nx, nu, block, n_ext = _sizes(problem, intervals)
     h, t = _mesh(problem, intervals)
-    x, u, um = unpack(problem, w, intervals)
-    tn, y_nodes = jnp.arange(intervals + 1) * h, jnp.concatenate([x, u], 1)
-    node_f = lambda y, tt: ocp.dynamics(problem, y[:nx], y[nx:], tt)  # noqa: E731
-    f, jf = jax.vmap(lambda y, tt: value_and_jacobian(lambda yy: node_f(yy, tt), y))(y_nodes, tn)
-    xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
-
-    def midpoint(y, tt, mk):
-        def g(yy):
-            return 4 * h / 6 * (problem.cost(yy[:nx], yy[nx:], tt, problem.system) - jnp.dot(mk, node_f(yy, tt)))
-
-        return _hessian_by_differences(g, y)
-
-    grad_m, hess_m = jax.vmap(midpoint)(jnp.concatenate([xm, um], 1), t + h / 2, mu)
-    c = grad_m[:, :nx]
-    # J = d(xm, um_k)/d[x_k, u_k, um_k, x_{k+1}, u_{k+1}], (N, n_x+n_u, 2 n_x+3 n_u)
-    eye_x = jnp.eye(nx, dtype=x.dtype)
-    d_xm = jnp.concatenate([0.5 * eye_x + h / 8 * jf[:-1, :, :nx], h / 8 * jf[:-1, :, nx:],
-                            jnp.zeros((intervals, nx, nu), x.dtype), 0.5 * eye_x - h / 8 * jf[1:, :, :nx],
-                            -h / 8 * jf[1:, :, nx:]], axis=2)
-    d_um = jnp.zeros((intervals, nu, 2 * nx + 3 * nu), x.dtype).at[:, :, nx + nu : nx + 2 * nu].set(jnp.eye(nu))
-    jac = jnp.concatenate([d_xm, d_um], axis=1)
-    interval_blocks = jnp.einsum("kia,kij,kjb->kab", jac, hess_m, jac)
-    pad = jnp.zeros((1, nx), x.dtype)
+    y, _, jac_points = _collocation_points(problem, w, intervals) if points is None else points
+    n1 = intervals + 1
+    # G = 4h/6 (L - mu_k^T f) at the midpoints, its gradient c = dG/dxm from the Jacobian there.
+    cov_m = 4 * h / 6 * jnp.concatenate([-mu, jnp.ones((intervals, 1), w.dtype)], axis=1)
+    c = jnp.einsum("ki,kij->kj", cov_m, jac_points[n1:])[:, :nx]
+    pad = jnp.zeros((1, nx), w.dtype)
     beta = jnp.concatenate([-h / 6 * mu + h / 8 * c, pad]) + jnp.concatenate([pad, -h / 6 * mu - h / 8 * c])
-    weight = h / 6 * jnp.ones(intervals + 1, x.dtype).at[1:-1].set(2.0)
-
-    def node(y, tt, wj, bj):
-        return _hessian_by_differences(lambda yy: wj * problem.cost(yy[:nx], yy[nx:], tt, problem.system)
-                                       + jnp.dot(bj, node_f(yy, tt)), y)[1]
-
-    node_blocks = jax.vmap(node)(y_nodes, tn, weight, beta)
+    weight = h / 6 * jnp.ones(n1, w.dtype).at[1:-1].set(2.0)
+    # w_j L + beta_j^T f at the nodes, G at the midpoints.
+    covectors = jnp.concatenate([jnp.concatenate([beta, weight[:, None]], axis=1), cov_m])
+    gradient = _pointwise(_point_gradient, problem)
+    tn = jnp.arange(n1) * h
+    blocks = jax.vmap(lambda yy, tt, cv: _hessian_by_differences(lambda v: gradient(v, tt, cv), yy)[1])(
+        y, jnp.concatenate([tn, t + h / 2]), covectors)
+    jac = _midpoint_jacobian(problem, h, jac_points[:n1, :nx], intervals)
+    interval_blocks = jnp.einsum("kia,kij,kjb->kab", jac, blocks[n1:], jac)
     idx = _slices(problem, intervals)
-    nodes = jnp.arange(intervals + 1)[:, None] * block + jnp.arange(nx + nu)[None, :]
+    at_nodes = jnp.arange(n1)[:, None] * block + jnp.arange(nx + nu)[None, :]
     hl = jnp.zeros((n_ext, n_ext), w.dtype).at[idx[:, :, None], idx[:, None, :]].add(interval_blocks)
-    return hl.at[nodes[:, :, None], nodes[:, None, :]].add(node_blocks)
+    return hl.at[at_nodes[:, :, None], at_nodes[:, None, :]].add(blocks[:n1])
 
 
 def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals: int):
@@ -276,29 +325,36 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
     ``J + sum_k mu_k^T defect_k + nu^T psi``, over the extended unknowns (with ``x_0``),
     assembled densely from blocks computed for all intervals at once.
 
-    Per interval: the Jacobian of ``[defect, cost]`` by forward mode (all tangents in one
-    ``vmap``, the primal shared); the Hessian from blocks of single dynamics evaluations
+    Every derivative of the dynamics and the running cost is of one point (a node or a
+    midpoint, :func:`_pointwise`, :func:`_collocation_points`): per interval, the Jacobian
+    of ``[defect, cost]`` by the chain rule from ``d[f, L]/d[x, u]`` at its two nodes
+    (shared with the next interval) and at its midpoint, through ``d(xm, um)/dv``
+    (:func:`_midpoint_jacobian`); the Hessian from blocks of single dynamics evaluations
     (:func:`_lagrangian_hessian`).  The SQP measures each iterate by one call, so its
     program holds each derivative once; before, the Jacobian and the Hessian were traced
     twice (the iteration and the final curvature) and the cost and constraints three times
     (the line search): planar2, 20 intervals, 2-core CPU, the collocation stage's lowering
-    and compilation took 405 s then and 201 s after.  All derivatives as reverse-mode passes
-    in one ``vmap`` (the Jacobian's rows from unit cotangents) compiled faster still (121 s)
-    but ran 2.2x slower on lemur4.  psi's terms by ``jax.jacfwd`` and ``jax.hessian``."""
-    nx, _, block, n_ext = _sizes(problem, intervals)
-    h, t = _mesh(problem, intervals)
+    and compilation took 405 s then and 201 s after.  psi's terms by ``jax.jacfwd`` and
+    ``jax.hessian``."""
+    nx, n_u, block, n_ext = _sizes(problem, intervals)
+    h, _ = _mesh(problem, intervals)
+    points = _collocation_points(problem, w, intervals)
+    y, values, jac_points = points
+    n1 = intervals + 1
+    x, nodes, mid = y[:n1, :nx], values[:n1], values[n1:]
+    defect = x[1:] - x[:-1] - h / 6 * (nodes[:-1, :nx] + 4 * mid[:, :nx] + nodes[1:, :nx])
+    cost = h / 6 * (nodes[:-1, nx] + 4 * mid[:, nx] + nodes[1:, nx])
+    # d[f, L]/dv at the interval's start node, midpoint and end node; v = [a, um_k, b].
+    width = 2 * nx + 3 * n_u
+    jac_nodes = jac_points[:n1]
+    at_a = jnp.pad(jac_nodes[:-1], ((0, 0), (0, 0), (0, width - nx - n_u)))
+    at_b = jnp.pad(jac_nodes[1:], ((0, 0), (0, 0), (width - nx - n_u, 0)))
+    at_m = jnp.einsum("kij,kjb->kib", jac_points[n1:], _midpoint_jacobian(problem, h, jac_nodes[:, :nx], intervals))
+    simpson = h / 6 * (at_a + 4 * at_m + at_b)
+    eye_x = jnp.eye(nx, dtype=w.dtype)
+    step = jnp.zeros((nx, width), w.dtype).at[:, nx + 2 * n_u : 2 * nx + 2 * n_u].set(eye_x).at[:, :nx].add(-eye_x)
+    jac, grad = step[None] - simpson[:, :nx], simpson[:, nx]
     idx = _slices(problem, intervals)
-    v = _extended(problem, w)[idx]
-
-    def local(tk, vk):
-        def stacked(vv):
-            defect, cost = _interval(problem, h, tk, vv)
-            return jnp.concatenate([defect, cost[None]])
-
-        val, jac = value_and_jacobian(stacked, vk)
-        return val[:nx], val[nx], jac[:nx], jac[nx]
-
-    defect, cost, jac, grad = jax.vmap(local)(t, v)
     fin = slice(intervals * block, intervals * block + nx)
     x_n = _extended(problem, w)[fin]
     psi_fn = lambda xx: ocp.terminal_function(problem, xx)  # noqa: E731
@@ -309,7 +365,7 @@ def _derivatives(problem: ocp.Problem, w: Array, mu: Array, nu: Array, intervals
     rows = jnp.arange(n_def).reshape(intervals, nx)
     a = jnp.zeros((n_def + psi.shape[0], n_ext), w.dtype).at[rows[:, :, None], idx[:, None, :]].set(jac)
     a = a.at[n_def:, fin].set(dpsi)
-    hl = _lagrangian_hessian(problem, w, mu, intervals)
+    hl = _lagrangian_hessian(problem, w, mu, intervals, points)
     return jnp.sum(cost), g, jnp.concatenate([defect.ravel(), psi]), a, hl.at[fin, fin].add(hpsi)
 
 

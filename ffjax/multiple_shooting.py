@@ -186,7 +186,11 @@ def segment_growth_rates(problem: ocp.Problem, z: Array, segments: int, steps: i
 def graded_fractions(problem: ocp.Problem, z: Array, segments: int, steps: int) -> Array:
     """Node fractions equidistributing the growth rates measured at the unknowns ``z`` on
     ``segments`` uniform nodes (:func:`segment_growth_rates`, held constant from ``t = 0`` to
-    the first midpoint and from the last midpoint to ``tf``)."""
+    the first midpoint and from the last midpoint to ``tf``).  One segment has no inner
+    node: ``[0, 1]`` without measuring the flow (planar2's collocation stage: single
+    shooting, :func:`ffjax.collocation_stage.default_stage`)."""
+    if segments == 1:
+        return jnp.asarray([0.0, 1.0], dtype=jnp.result_type(z))
     tm, rate = segment_growth_rates(problem, z, segments, steps)
     grid = jnp.concatenate([jnp.zeros(1, tm.dtype), tm, jnp.reshape(problem.duration, (1,)).astype(tm.dtype)])
     return equidistributed_fractions(grid, jnp.concatenate([rate[:1], rate, rate[-1:]]), segments)
