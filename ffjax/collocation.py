@@ -222,11 +222,14 @@ def _pointwise(fun, problem: ocp.Problem):
     the system folded in (:func:`ffjax.scalarize.fold`, as the shooting's right-hand side):
     the collocation's derivatives are these point functions, ``vmap``-ed over the nodes and
     midpoints and put together by the chain rule.  On planar2 (25 intervals, 2-core CPU,
-    2026-12-21, ``benchmarks/collocation_bench.py``) the SQP's measurement of an iterate
-    (:func:`_derivatives`) took 47 s to compile and 61 ms a call with the plain dynamics
-    differentiated per interval (forward mode over the interval's 26 unknowns), against
-    21 s and 6.4 ms this way; lemur4's point Jacobian and gradient exceed
-    ``scalarize.MAX_OPERATIONS`` and run as the plain functions."""
+    2026-12-21) the SQP's measurement of an iterate (:func:`_derivatives`) took 47 s to
+    compile and 61 ms a call with the plain dynamics differentiated per interval (forward
+    mode over the interval's 26 unknowns), against 21 s and 6.4 ms this way; in
+    ``benchmarks/collocation_bench.py`` beside another job 113 s and 104 ms against 45 s and
+    8.4 ms (``results/collocation_bench_planar2_cpu.json``); the whole SQP compiled in 47 s
+    instead of 110 s (that one beside another job), and its iterations from the six singular straight lines of the
+    30-pair study took 4.7 s instead of 30.9 s.  lemur4's point Jacobian and gradient
+    exceed ``scalarize.MAX_OPERATIONS`` and run as the plain functions."""
     return fold(fun, ocp.lane_free(problem))
 
 
