@@ -60,3 +60,13 @@ def no_cache_writes_in_this_test():
     """``persistent_cache_writes_off`` for one test."""
     with persistent_cache_writes_off():
         yield
+
+
+def pytest_runtest_logreport(report):
+    """Where ``tests/run_suite.sh`` asks (``FFJAX_SUITE_PASSED``), each test that passed or
+    was skipped, one node id a line: after a worker crash the script runs every other test
+    again in one process (an xdist session can end at a crash without running the rest)."""
+    path = os.environ.get("FFJAX_SUITE_PASSED")
+    if path and ((report.when == "call" and report.passed) or report.skipped):
+        with open(path, "a") as fh:
+            fh.write(report.nodeid + "\n")

@@ -108,6 +108,24 @@ def test_hessian_blocks_agree_with_the_whole_lagrangian(solved, lagrangian_gradi
     assert np.max(np.abs(hl - whole)) <= 1e-6 * np.max(np.abs(whole))
 
 
+def test_derivatives_agree_with_autodiff_of_the_plain_transcription(solved, derivatives):
+    """The SQP's cost, constraints, gradient and constraint Jacobian (scalarized point
+    functions at the nodes and midpoints, put together by the chain rule) against the plain
+    transcription (``objective``, ``constraints``: the dynamics of each interval) and its
+    autodiff derivatives, at a point off the optimum."""
+    p, _, res, _ = solved
+    nx = p.n_state
+    w = res.w + 0.05 * jnp.asarray(np.random.default_rng(7).normal(size=res.w.shape))
+    cost, g, c, a, _ = derivatives(w, res.mu, res.nu)
+    plain_cost, plain_c = co._objective_and_constraints(p, w, INTERVALS)
+    assert abs(float(cost) - float(plain_cost)) <= 1e-12 * abs(float(plain_cost))
+    assert np.max(np.abs(np.asarray(c) - np.asarray(plain_c))) <= 1e-12 * np.max(np.abs(np.asarray(plain_c)))
+    grad = np.asarray(jax.grad(lambda v: co.objective(p, v, INTERVALS))(w))
+    assert np.max(np.abs(np.asarray(g)[nx:] - grad)) <= 1e-11 * np.max(np.abs(grad))
+    jac = np.asarray(jax.jacfwd(lambda v: co.constraints(p, v, INTERVALS))(w))
+    assert np.max(np.abs(np.asarray(a)[:, nx:] - jac)) <= 1e-11 * np.max(np.abs(jac))
+
+
 def test_newton_step_solves_the_kkt_system(solved, derivatives):
     """The SQP's step (null-space method: Cholesky factors of ``A A^T`` and of the reduced
     Hessian) against numpy's dense solve of the KKT system with the same inertia correction,
