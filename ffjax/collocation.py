@@ -227,9 +227,10 @@ def _pointwise(fun, problem: ocp.Problem):
     mode over the interval's 26 unknowns), against 21 s and 6.4 ms this way; in
     ``benchmarks/collocation_bench.py`` beside another job 113 s and 104 ms against 45 s and
     8.4 ms (``results/collocation_bench_planar2_cpu.json``); the whole SQP compiled in 47 s
-    instead of 110 s (that one beside another job), and its iterations from the six singular straight lines of the
-    30-pair study took 4.7 s instead of 30.9 s.  lemur4's point Jacobian and gradient
-    exceed ``scalarize.MAX_OPERATIONS`` and run as the plain functions."""
+    instead of 110 s (that one beside another job), and its iterations from the six
+    singular straight lines of the 30-pair study took 4.7 s instead of 30.9 s.  lemur4's
+    point Jacobian and gradient exceed ``scalarize.MAX_OPERATIONS`` and run as the plain
+    functions."""
     return fold(fun, ocp.lane_free(problem))
 
 
@@ -269,6 +270,8 @@ def _collocation_points(problem: ocp.Problem, w: Array, intervals: int) -> tuple
     x, u, um = unpack(problem, w, intervals)
     tn = jnp.arange(intervals + 1) * h
     at_nodes = jnp.concatenate([x, u], 1)
+    # The midpoints need f at the nodes first: a values-only pass there (a small program)
+    # keeps the Jacobian of every point in one vmap instead of two copies in the program.
     f = jax.vmap(_pointwise(_point_values, problem))(at_nodes, tn)[:, :nx]
     xm = 0.5 * (x[:-1] + x[1:]) + h / 8 * (f[:-1] - f[1:])
     y = jnp.concatenate([at_nodes, jnp.concatenate([xm, um], 1)])
