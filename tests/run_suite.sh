@@ -4,7 +4,7 @@
 # persistent compilation cache (reading an entry, 2026-12-20: tests/test_direct.py, a clean
 # clone; writing one: tests/conftest.py, notebook 03, tests/test_reference.py).  A worker
 # killed so fails the test it was running, and xdist may end the whole session there
-# ("Unexpectedly no active workers available", 2026-12-21, with 3 tests not run).  Where
+# ("Unexpectedly no active workers available", 2026-12-21: one test never ran).  Where
 # the run shows such a crash, every test that did not pass (tests/conftest.py lists the
 # ones that did) runs once more in one process, and that run decides: a real failure fails
 # it again.
@@ -27,9 +27,9 @@ fi
 strip() { sed 's/@[^@ ]*$//' | sort -u; }
 crashed=$(sed -n "s/^worker '[^']*' crashed while running '\(.*\)'$/\1/p" "$log" | strip)
 failed=$(sed -nE 's/^(FAILED|ERROR) //p' "$log" | sed 's/ - .*//' | strip)
-mapfile -t rest < <(sort -u <(comm -23 <("$py" -m pytest -q --collect-only "$@" 2>/dev/null | grep "::" | sort -u) \
-                                       <(strip < "$passed")) \
-                            <(comm -23 <(printf '%s\n' "$failed" | grep . | sort -u) <(printf '%s\n' "$crashed" | sort -u)))
+collected=$("$py" -m pytest -q --collect-only "$@" 2>/dev/null | grep "::" | sort -u)
+mapfile -t rest < <(sort -u <(comm -23 <(printf '%s\n' "$collected") <(strip < "$passed")) \
+                            <(comm -23 <(printf '%s\n' "$failed") <(printf '%s\n' "$crashed")) | grep .)
 if [ "${#rest[@]}" -eq 0 ]; then
     echo "run_suite: a worker crashed; every test passed (a crashed one when run again by xdist)"
     exit 0
