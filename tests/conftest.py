@@ -62,11 +62,15 @@ def no_cache_writes_in_this_test():
         yield
 
 
+# Absolute at import: tests change the working directory (the notebooks run in theirs), and
+# a relative path then failed the hook, an INTERNALERROR that ended the session (CI, 2026-12-21).
+SUITE_PASSED = os.path.abspath(os.environ["FFJAX_SUITE_PASSED"]) if os.environ.get("FFJAX_SUITE_PASSED") else None
+
+
 def pytest_runtest_logreport(report):
     """Where ``tests/run_suite.sh`` asks (``FFJAX_SUITE_PASSED``), each test that passed or
-    was skipped, one node id a line: after a worker crash the script runs every other test
-    again in one process (an xdist session can end at a crash without running the rest)."""
-    path = os.environ.get("FFJAX_SUITE_PASSED")
-    if path and ((report.when == "call" and report.passed) or report.skipped):
-        with open(path, "a") as fh:
+    was skipped, one node id a line: after a run cut short the script runs every other test
+    again (an xdist session can end at a crash without running the rest)."""
+    if SUITE_PASSED and ((report.when == "call" and report.passed) or report.skipped):
+        with open(SUITE_PASSED, "a") as fh:
             fh.write(report.nodeid + "\n")

@@ -1,19 +1,19 @@
 #!/usr/bin/env bash
 # The test suite (`make test`): two pytest-xdist workers, a file with module fixtures on one
-# worker (its xdist_group mark).  A worker can die or stop in the middle of a test for
-# reasons that are not the test's: jax 0.10.2's CPU runtime has segfaulted inside its
-# persistent compilation cache (reading an entry, 2026-12-20: tests/test_direct.py, a clean
-# clone; writing one: tests/conftest.py, notebook 03, tests/test_reference.py), and a CI
-# worker was interrupted (KeyboardInterrupt, 2026-12-21, notebook 02).  xdist may then end
-# the whole session without running the rest ("Unexpectedly no active workers available",
-# or an INTERNALERROR, rc 3, after 49 of 189 tests).  Where a run is cut short so (a crash
-# in its log, or pytest's rc 2 "interrupted" / 3 "internal error"), every test that did not
+# worker (its xdist_group mark).  A worker can die in the middle of a test for reasons that
+# are not the test's: jax 0.10.2's CPU runtime has segfaulted inside its persistent
+# compilation cache (reading an entry, 2026-12-20: tests/test_direct.py, a clean clone;
+# writing one: tests/conftest.py, notebook 03, tests/test_reference.py).  xdist may then end
+# the whole session without running the rest ("Unexpectedly no active workers available"),
+# and an error in a worker's hook ends it with an INTERNALERROR (rc 3; CI, 2026-12-21, 49 of
+# 188 tests run).  Where a run is cut short so (a crash in its log, or pytest's rc 2
+# "interrupted" / 3 "internal error"), every test that did not
 # pass (tests/conftest.py lists the ones that did) runs again: with the two workers if more
 # than a few are left, and, if that is cut short too, once more in one process.  The last
 # run decides: a real failure fails it again; a run that is not cut short fails as it is.
 #     tests/run_suite.sh PYTHON LOG [PYTEST_ARGS...]   (default: tests)
 set -uo pipefail
-py=$1 log=$2
+py=$1 log=$(cd "$(dirname "$2")" && pwd)/$(basename "$2")  # absolute: tests change directory
 shift 2
 [ $# -gt 0 ] || set -- tests
 passed="$log.passed" this_run="$log.run"
