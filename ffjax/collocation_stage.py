@@ -41,7 +41,8 @@ options are the system's (``default_stage``) unless the solve gives them:
    (``multiple_root``: damping 1e-10 relative to diag(J^T J), backtracking; the Jacobian
    only at accepted points; stopped where 20 trials have not halved max |r|), then, where it
    has not converged, with the exact forward-mode Jacobian and Nielsen's damping
-   (``exact_root``) from its last iterate.  Near the
+   (``exact_root``) from its last iterate (and, with ``retry_segments``, where that has not
+   converged either, both once more on more graded segments from the SQP point).  Near the
    extremal Newton converges fast; Nielsen's damping from 1e-6 swamps the weak directions
    of the ill-conditioned multiple-shooting Jacobian (cond 1e9 on lemur4): on the lemur4
    paper case (0.131795 point, 40 graded segments, 400 steps) near-Newton with forward
@@ -148,12 +149,24 @@ class CollocationStage:
     # curvature +9.5e-4; IPOPT from the straight line on 100: 0.149394).  On 50 intervals
     # from the line the SQP converged to another point, 0.463345 (63 iterations).
     coarse_factor: int = 4
+    # Where multiple shooting on ``segments`` ends unconverged, once more on at most
+    # ``retry_segments`` graded segments from the same SQP point (0: never; more than
+    # ``segments``): the most, not above it and above ``segments``, that divide the solve's
+    # ``steps`` (``_retry_segments``; none: no retry).  For planar's one segment (single
+    # shooting, whose sensitivity floor some extremals lie below: 7 of 193 stage lanes of
+    # the 1,000-pair study, seed 0, stopped at max |r| 2.5e-8 to 8e-5 after 100 + 60 trials,
+    # 36-202 s each, 2026-12-21).  Off by default: not yet measured on those lanes
+    # (``benchmarks/stage_retry_bench.py`` finds and measures them).
+    retry_segments: int = 0
 
     def __post_init__(self):
-        for name in ("refine", "max_step_doublings", "coarse_factor"):
-            value, least = getattr(self, name), 0 if name == "max_step_doublings" else 1
+        for name in ("refine", "max_step_doublings", "coarse_factor", "retry_segments"):
+            value, least = getattr(self, name), 0 if name in ("max_step_doublings", "retry_segments") else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"CollocationStage.{name} must be an integer >= {least}, got {value!r}")
+        if self.retry_segments and self.retry_segments <= self.segments:
+            raise ValueError(f"CollocationStage.retry_segments must be 0 or more than segments ({self.segments}), "
+                             f"got {self.retry_segments!r}")
         if not isinstance(self.second_guess, bool):
             raise ValueError(f"CollocationStage.second_guess must be True or False, got {self.second_guess!r}")
         if not self.mesh_tol >= 0.0:
@@ -229,11 +242,24 @@ def _collocate(x0: Array, goal: Array, w0: Array, static, duration: Array):
     stage = static.config.collocation_stage
     p = static.problem(x0, goal, duration=duration)
     res = co.solve_collocation(p, w0, stage.collocation)
+    return (res, *_graded_unknowns(p, res, stage, static.config.steps))
+
+
+def _graded_unknowns(p, res: co.CollocationResult, stage: CollocationStage, steps: int) -> tuple[Array, Array]:
+    """Multiple-shooting unknowns from the SQP point ``res`` at the stage's ``segments``
+    nodes graded by the flow's growth rates, and the node fractions."""
     t, x, lam = co.trajectory_samples(p, res, stage.collocation.intervals)
-    k, steps = stage.segments, static.config.steps
+    k = stage.segments
     z_uniform = ms.node_guess(p, t, x, lam, res.nu, k)
     fractions = ms.graded_fractions(p, z_uniform, k, steps)
-    return res, ms.node_guess(p, t, x, lam, res.nu, k, fractions), fractions
+    return ms.node_guess(p, t, x, lam, res.nu, k, fractions), fractions
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _regraded(x0: Array, goal: Array, res: co.CollocationResult, static, duration: Array):
+    """:func:`_graded_unknowns` of an SQP point on ``static``'s segments (the retry)."""
+    p = static.problem(x0, goal, duration=duration)
+    return _graded_unknowns(p, res, static.config.collocation_stage, static.config.steps)
 
 
 @functools.partial(jax.jit, static_argnames=("static", "exact"))
@@ -242,6 +268,18 @@ def _multiple_shooting(x0: Array, goal: Array, z0: Array, fractions: Array, stat
     p = static.problem(x0, goal, duration=duration)
     root = stage.exact_root if exact else stage.multiple_root
     return ms.solve_multiple_shooting(p, z0, stage.segments, static.config.steps, root, fractions)
+
+
+def _retry_segments(stage: CollocationStage, steps: int) -> int:
+    """The retry's segments (``CollocationStage.retry_segments``) for ``steps`` RK4 steps; 0: none."""
+    return next((k for k in range(stage.retry_segments, stage.segments, -1) if steps % k == 0), 0)
+
+
+def with_segments(static, segments: int):
+    """``static`` with the stage's multiple-shooting ``segments`` replaced (and no retry)."""
+    config = static.config
+    stage = dataclasses.replace(config.collocation_stage, segments=segments, retry_segments=0)
+    return dataclasses.replace(static, config=dataclasses.replace(config, collocation_stage=stage))
 
 
 def with_mesh(static, intervals: int | None = None, steps: int | None = None):
@@ -474,14 +512,30 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
                  "%.2g), start max |r| %.2g", steps, miss, out["intervals"], error, start_residual)
         root, steps, more = _shoot_until_replayed(static, x0, goal, z0, fractions, t_nodes, steps, d, replay_miss)
         iterations += more
+    segments = stage.segments
+    if root is not None and int(root.result) != shooting.RESULTS.successful and _retry_segments(stage, steps):
+        segments = _retry_segments(stage, steps)
+        log.info("multiple shooting on %d segment(s) did not converge (residual %.3g): again on %d graded segments "
+                 "from the SQP point", stage.segments, float(root.residual), segments)
+        z_k, fractions_k = _regraded(jnp.asarray(x0), jnp.asarray(goal), res, with_segments(fine, segments), d)
+        t_k = ms.node_times(p, segments, fractions_k)
+        again, steps_k, more = _shoot_until_replayed(with_segments(static, segments), x0, goal, z_k, fractions_k,
+                                                     t_k, steps, d, replay_miss)
+        iterations += more
+        # Kept where it converged or ended lower (a NaN residual is never lower; any finite one beats a NaN).
+        lower = np.isfinite(float(again.residual)) and not float(again.residual) >= float(root.residual)
+        if int(again.result) == shooting.RESULTS.successful or lower:
+            root, steps, t_nodes = again, steps_k, t_k
+        else:
+            segments = stage.segments
     if root is None:
         nz = p.n_state + p.n_terminal
         return dict(out, z=np.full(nz, np.nan), y_nodes=None, t_nodes=None, steps=steps, residual=np.nan,
                     result=shooting.RESULTS.nonfinite, iterations=iterations)
-    nodes, _ = ms.unknowns_to_nodes(p, root.z, stage.segments)
-    return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, root.z, stage.segments)), y_nodes=np.asarray(nodes),
+    nodes, _ = ms.unknowns_to_nodes(p, root.z, segments)
+    return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, root.z, segments)), y_nodes=np.asarray(nodes),
                 t_nodes=np.asarray(t_nodes), steps=steps, residual=float(root.residual), result=int(root.result),
-                iterations=iterations)
+                iterations=iterations, segments=segments)
 
 
 def _shoot(static, x0, goal, z0, fractions, steps, d) -> tuple[object, int]:

@@ -226,6 +226,11 @@ class _Static:
         if self.config.collocation_stage is None:
             stage = default_stage(self.system.value)
             object.__setattr__(self, "config", dataclasses.replace(self.config, collocation_stage=stage))
+        config, stage = self.config, self.config.collocation_stage
+        if config.collocation == "fallback" or (config.collocation == "spatial" and not self.system.value.planar):
+            if config.steps % stage.segments:  # multiple shooting's RK4 grid is the solve's, shared by its segments
+                raise ValueError(f"SingleShooting.steps ({config.steps}) must be a multiple of the collocation "
+                                 f"stage's segments ({stage.segments})")
 
     def problem(self, x0, goal, goal_velocity=None, duration=None) -> ocp.Problem:
         return make_problem(self.system.value, x0, goal, self.duration if duration is None else duration, self.cost,

@@ -30,7 +30,8 @@ STEPS, INTERVALS, SEGMENTS = 100, 20, 10
 # (robust=False: the singular pairs go from the fast path straight to the collocation stage.)
 CONFIG = fs.SingleShooting(steps=STEPS, reference_steps=50, robust=False, collocation="fallback",
                            collocation_stage=cs.CollocationStage(collocation=co.Collocation(intervals=INTERVALS),
-                                                                 segments=SEGMENTS, second_guess=True))
+                                                                 segments=SEGMENTS, second_guess=True,
+                                                                 retry_segments=2 * SEGMENTS))
 STATIC = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, CONFIG)
 # Random pairs of the 30-pair study (seed 0) whose straight line is dynamically singular:
 # the first has a regular sub-line for the guess, the second none (joint interpolation).
@@ -492,10 +493,50 @@ def test_refinement_reasons():
     assert cs._refinement_reason(dataclasses.replace(stage, start_tol=5.0), 3.5e-4, 2.99) is None
 
 
+def test_unconverged_shooting_is_retried_on_more_segments(solved, monkeypatch):
+    """Where multiple shooting on the stage's segments ends unconverged (here forced: its
+    root is marked stopped at the cap), it runs again on ``retry_segments`` graded
+    segments from the same SQP point: the same extremal as single shooting, the record's
+    nodes on the retry's segments."""
+    p, sol, _, _ = solved
+    shoot, segments = cs._shoot_until_replayed, []
+
+    def first_stops(static, *args):
+        root, steps, iterations = shoot(static, *args)
+        segments.append(static.config.collocation_stage.segments)
+        if len(segments) == 1:
+            root = dataclasses.replace(root, result=jnp.asarray(shooting.RESULTS.max_steps_reached))
+        return root, steps, iterations
+
+    monkeypatch.setattr(cs, "_shoot_until_replayed", first_stops)
+    out = cs.solve_by_collocation(STATIC, np.asarray(p.x0), START, GOAL, 4.0)
+    retry = CONFIG.collocation_stage.retry_segments
+    assert segments == [SEGMENTS, retry] and out["segments"] == retry
+    assert out["y_nodes"].shape == (retry, 2 * p.n_state) and out["t_nodes"].shape == (retry + 1,)
+    assert np.all(np.diff(out["t_nodes"]) > 0) and out["t_nodes"][-1] == pytest.approx(4.0, rel=1e-14)
+    assert int(out["result"]) == shooting.RESULTS.successful and out["residual"] <= CONFIG.root.tol
+    z_star = np.asarray(sol.unknowns)
+    assert np.max(np.abs(out["z"] - z_star)) <= 1e-7 * np.max(np.abs(z_star))
+
+
+def test_retry_segments_divide_the_steps():
+    """The retry's segments: the most within ``(segments, retry_segments]`` that divide the
+    steps, none (0) where no such number does."""
+    stage = cs.CollocationStage(segments=1, retry_segments=8)
+    for steps in range(1, 401):
+        k = cs._retry_segments(stage, steps)
+        divisors = [j for j in range(stage.segments + 1, stage.retry_segments + 1) if steps % j == 0]
+        assert k == (max(divisors) if divisors else 0)
+    assert [cs._retry_segments(stage, n) for n in (200, 100, 150, 101)] == [8, 5, 6, 0]
+    assert cs._retry_segments(cs.default_stage(SYSTEM), 200) == 0  # off by default
+
+
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
                                           ("mesh_tol", -1e-3), ("mesh_tol", float("nan")), ("miss_fraction", 0.0),
                                           ("miss_fraction", 1.5), ("start_tol", 0.0), ("start_tol", float("nan")),
-                                          ("second_guess", 1), ("coarse_factor", 0), ("coarse_factor", 4.0)])
+                                          ("second_guess", 1), ("coarse_factor", 0), ("coarse_factor", 4.0),
+                                          ("retry_segments", -1), ("retry_segments", 80.0),
+                                          ("retry_segments", cs.CollocationStage().segments)])
 def test_stage_options_are_checked(field, value):
     with pytest.raises(ValueError, match=f"CollocationStage.{field}"):
         cs.CollocationStage(**{field: value})
@@ -510,7 +551,10 @@ def test_default_stage_follows_the_system():
     assert planar == cs.default_stage(SYSTEM)
     assert (planar.collocation.intervals, planar.segments) == (cs.PLANAR_INTERVALS, cs.PLANAR_SEGMENTS)
     spatial = fs._Static(Constant(lemur4()), 4.0, torque_norm, None, fs.SingleShooting()).config.collocation_stage
-    assert spatial == cs.CollocationStage()
+    assert spatial == cs.CollocationStage() and spatial.retry_segments == 0
+    # Multiple shooting's RK4 grid is the solve's: refused before any computation.
+    with pytest.raises(ValueError, match="multiple of the collocation stage's segments"):
+        fs._Static(Constant(lemur4()), 4.0, torque_norm, None, fs.SingleShooting(steps=100))
     assert STATIC.config.collocation_stage is CONFIG.collocation_stage
     with pytest.raises(TypeError, match="collocation_stage"):
         fs.SingleShooting(collocation_stage=co.Collocation())

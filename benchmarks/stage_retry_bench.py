@@ -1,0 +1,129 @@
+"""The planar collocation stage where its one shooting segment does not converge: the
+default stage (``collocation_stage.default_stage``) against ``retry`` (a stall test on the
+exact-Jacobian solve, 20 trials, then ``CollocationStage.retry_segments = 8`` graded
+segments from the same SQP point) and ``stall_only`` (the stall test alone).
+
+    PYTHONPATH=. .venv/bin/python benchmarks/stage_retry_bench.py [--n 1000] [--seed 0] [--lanes 12 345]
+
+Without ``--lanes`` it finds the stage's lanes of the study ``ffjax study --n N --seed S``
+itself: the pairs that single shooting and the continuation do not solve
+(``SingleShooting(collocation="never")`` on all of them, one call).  The default stage
+runs on every such lane; the other variants on those where it reached a KKT point and its
+multiple shooting ended unconverged.  Each variant runs the stage
+(``solve_by_collocation``, with the record's open-loop replay check) one lane after
+another in this process; per lane: result, residual, LM + SQP iterations, segments, RK4
+steps, cost of the extremal and wall time; per variant the total and the XLA compile time
+inside it (jax's backend-compile events).  About 45 min for the 1,000 pairs on the 2-core
+CPU.  Results: benchmarks/results/stage_retry_bench_<platform>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+from ffjax.cli import cpu_devices, serial_lapack
+
+serial_lapack()  # as the command line runs a study
+cpu_devices()
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+from jax._src import monitoring  # noqa: E402
+
+from ffjax import collocation_stage as cs  # noqa: E402
+from ffjax import shooting  # noqa: E402
+from ffjax import solution as fs  # noqa: E402
+from ffjax.study import random_pairs  # noqa: E402
+from ffjax.system import planar2  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import results_file  # noqa: E402
+
+DEFAULT = cs.default_stage(planar2())
+STALL = dataclasses.replace(DEFAULT, exact_root=dataclasses.replace(DEFAULT.exact_root, stall_trials=20))
+VARIANTS = {"default": DEFAULT, "retry": dataclasses.replace(STALL, retry_segments=8), "stall_only": STALL}
+COMPILE_SECONDS = [0.0]
+
+
+def _on_event(event: str, seconds: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        COMPILE_SECONDS[0] += seconds
+
+
+def run_variant(name: str, pairs: np.ndarray, indices: list[int]) -> dict:
+    system = planar2()
+    config = fs.SingleShooting(collocation_stage=VARIANTS[name])
+    static = fs._Static(fs.Constant(system), 4.0, fs.ocp.torque_norm, None, config)
+    x0 = fs.validate_pairs(system, pairs[:, :2], pairs[:, 2:], 4.0)
+    rows, compile0, t_all = [], COMPILE_SECONDS[0], time.perf_counter()
+    for i in indices:
+
+        def replay_miss(y_nodes, t_nodes, shoot, i=i):  # the record's own check, as the solve runs it
+            lane = fs._lane_record(shoot, x0[i], pairs[i, 2:], y_nodes, t_nodes)
+            return max(float(lane[3]), float(lane[4]))
+
+        t0 = time.perf_counter()
+        r = cs.solve_by_collocation(static, x0[i], pairs[i, :2], pairs[i, 2:], 4.0, replay_miss)
+        seconds = time.perf_counter() - t0
+        converged = r["result"] == shooting.RESULTS.successful
+        cost = np.nan
+        if converged:
+            record = fs._lane_record(fs.with_mesh(static, steps=r["steps"]), x0[i], pairs[i, 2:], r["y_nodes"],
+                                     r["t_nodes"])
+            cost = float(record[1])  # the spec's cost, u^T u / 2 integrated
+        rows.append(dict(pair=int(i), result=shooting.RESULTS.names[int(r["result"])], residual=float(r["residual"]),
+                         shooting=bool(np.isfinite(r["start_residual"])), collocation=r["collocation_result"],
+                         iterations=int(r["iterations"]), segments=int(r.get("segments", cs.PLANAR_SEGMENTS)),
+                         steps=int(r["steps"]), cost=cost, seconds=round(seconds, 2)))
+        print(name, rows[-1], flush=True)
+    return dict(variant=name, pairs=rows, seconds=round(time.perf_counter() - t_all, 1),
+                compile_seconds=round(COMPILE_SECONDS[0] - compile0, 1),
+                converged=sum(row["result"] == "successful" for row in rows))
+
+
+def stage_lanes(pairs: np.ndarray) -> tuple[list[int], float]:
+    """The pairs single shooting and the continuation leave unconverged, and the seconds."""
+    t0 = time.perf_counter()
+    sol = fs.solve(planar2(), pairs[:, :2], pairs[:, 2:], 4.0, solver=fs.SingleShooting(collocation="never"))
+    return [int(i) for i in np.flatnonzero(~np.asarray(sol.converged))], time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lanes", type=int, nargs="+", default=None, help="the stage's lanes (default: found)")
+    args = ap.parse_args()
+    monitoring.register_event_duration_secs_listener(_on_event)
+    pairs = random_pairs("planar2", args.n, args.seed)
+    found = None
+    lanes = args.lanes
+    if lanes is None:
+        lanes, seconds = stage_lanes(pairs)
+        found = dict(lanes=len(lanes), seconds=round(seconds, 1))
+        print(f"{len(lanes)} of {args.n} pairs left to the stage by single shooting and the continuation "
+              f"({seconds:.0f} s)", flush=True)
+    runs = [run_variant("default", pairs, lanes)]
+    # Where the default's multiple shooting ran and ended unconverged (its SQP reached a KKT point).
+    stalled = [row["pair"] for row in runs[0]["pairs"] if row["result"] != "successful" and row["shooting"]]
+    print("unconverged after multiple shooting:", stalled, flush=True)
+    if stalled:
+        runs += [run_variant(name, pairs, stalled) for name in ("retry", "stall_only")]
+    for run in runs:
+        print(f"{run['variant']}: {run['converged']} of {len(run['pairs'])} converged, {run['seconds']} s "
+              f"({run['compile_seconds']} s XLA compile)")
+    path = results_file.write("stage_retry_bench", dict(
+        command="benchmarks/stage_retry_bench.py " + " ".join(sys.argv[1:]), n=args.n, seed=args.seed,
+        found=found, stalled=stalled, runs=runs))
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
