@@ -18,7 +18,8 @@ study: $(STAMP)
 	$(VENV)/bin/ffjax study --system planar2 --n 30 --seed 0 --time 4 --out results/planar2-n30-seed0
 
 # Two workers; a file with module fixtures stays on one worker (its xdist_group mark); after
-# a run cut short by a worker crash every test that did not pass runs again (tests/run_suite.sh says how).
+# a run cut short (a worker crash, an internal error) every test that did not pass runs again
+# (tests/run_suite.sh says how).
 test: $(STAMP)
 	tests/run_suite.sh $(VENV)/bin/python $(VENV)/test.log
 
