@@ -155,8 +155,8 @@ class CollocationStage:
     # ``steps`` (``_retry_segments``; none: no retry).  For planar's one segment (single
     # shooting, whose sensitivity floor some extremals lie below: 7 of 193 stage lanes of
     # the 1,000-pair study, seed 0, stopped at max |r| 2.5e-8 to 8e-5 after 100 + 60 trials,
-    # 36-202 s each, 2026-12-21).  Off by default: not yet measured on those lanes
-    # (``benchmarks/stage_retry_bench.py`` finds and measures them).
+    # 36-202 s each, 2026-12-21; with 8 segments 4 of 4 such lanes measured converged,
+    # ``benchmarks/stage_retry_bench.py``, README).  Off by default until measured on all.
     retry_segments: int = 0
 
     def __post_init__(self):
