@@ -512,15 +512,19 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
                  "%.2g), start max |r| %.2g", steps, miss, out["intervals"], error, start_residual)
         root, steps, more = _shoot_until_replayed(static, x0, goal, z0, fractions, t_nodes, steps, d, replay_miss)
         iterations += more
-    segments = stage.segments
-    if root is not None and int(root.result) != shooting.RESULTS.successful and _retry_segments(stage, steps):
-        segments = _retry_segments(stage, steps)
+    segments, retry = stage.segments, _retry_segments(stage, steps)
+    if root is not None and int(root.result) != shooting.RESULTS.successful and retry:
+        segments = retry
         log.info("multiple shooting on %d segment(s) did not converge (residual %.3g): again on %d graded segments "
                  "from the SQP point", stage.segments, float(root.residual), segments)
         z_k, fractions_k = _regraded(jnp.asarray(x0), jnp.asarray(goal), res, with_segments(fine, segments), d)
         t_k = ms.node_times(p, segments, fractions_k)
+        # The replay check with the solve's options at the steps, as the lane's record runs it
+        # (one compilation of the record for these nodes, not one more for the retry's options).
+        retry_miss = None if replay_miss is None else (
+            lambda y_nodes, t_nodes, shoot: replay_miss(y_nodes, t_nodes, with_mesh(static, steps=shoot.config.steps)))
         again, steps_k, more = _shoot_until_replayed(with_segments(static, segments), x0, goal, z_k, fractions_k,
-                                                     t_k, steps, d, replay_miss)
+                                                     t_k, steps, d, retry_miss)
         iterations += more
         # Kept where it converged or ended lower (a NaN residual is never lower; any finite one beats a NaN).
         lower = np.isfinite(float(again.residual)) and not float(again.residual) >= float(root.residual)
