@@ -1,15 +1,17 @@
-"""The planar collocation stage where its one shooting segment does not converge: the
-default stage (``collocation_stage.default_stage``) against ``retry`` (a stall test on the
-exact-Jacobian solve, 20 trials, then ``CollocationStage.retry_segments = 8`` graded
-segments from the same SQP point) and ``stall_only`` (the stall test alone).
+"""The planar collocation stage where its one shooting segment does not converge:
+``no_retry`` (the stage without ``CollocationStage.retry_segments``) against ``default``
+(``collocation_stage.default_stage``: once more on 8 graded segments from the same SQP
+point) and ``stall_only`` (no retry; a stall test of 20 trials on the exact-Jacobian solve).
+(Before 2026-12-21 the default had no retry: ``stage_retry_bench_cpu_e9503bb.json`` names
+it ``default`` and the retry with the stall test ``retry``.)
 
     PYTHONPATH=. .venv/bin/python benchmarks/stage_retry_bench.py [--n 1000] [--seed 0] [--lanes 12 345]
 
 Without ``--lanes`` it finds the stage's lanes of the study ``ffjax study --n N --seed S``
 itself: the pairs that single shooting and the continuation do not solve
 (``SingleShooting(collocation="never")`` on all of them, one call).  The default stage
-runs on every such lane; the other variants on those where it reached a KKT point and its
-multiple shooting ended unconverged.  Each variant runs the stage
+``no_retry`` runs on every such lane; the other variants on those where it reached a KKT
+point and its multiple shooting ended unconverged.  Each variant runs the stage
 (``solve_by_collocation``, with the record's open-loop replay check) one lane after
 another in this process; per lane: result, residual, LM + SQP iterations, segments, RK4
 steps, cost of the extremal and wall time; per variant the total and the XLA compile time
@@ -47,8 +49,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_file  # noqa: E402
 
 DEFAULT = cs.default_stage(planar2())
-STALL = dataclasses.replace(DEFAULT, exact_root=dataclasses.replace(DEFAULT.exact_root, stall_trials=20))
-VARIANTS = {"default": DEFAULT, "retry": dataclasses.replace(STALL, retry_segments=8), "stall_only": STALL}
+NO_RETRY = dataclasses.replace(DEFAULT, retry_segments=0)
+STALL = dataclasses.replace(NO_RETRY, exact_root=dataclasses.replace(DEFAULT.exact_root, stall_trials=20))
+VARIANTS = {"no_retry": NO_RETRY, "default": DEFAULT, "stall_only": STALL}
 COMPILE_SECONDS = [0.0]
 
 
@@ -110,12 +113,12 @@ def main() -> None:
         found = dict(lanes=len(lanes), seconds=round(seconds, 1))
         print(f"{len(lanes)} of {args.n} pairs left to the stage by single shooting and the continuation "
               f"({seconds:.0f} s)", flush=True)
-    runs = [run_variant("default", pairs, lanes)]
-    # Where the default's multiple shooting ran and ended unconverged (its SQP reached a KKT point).
+    runs = [run_variant("no_retry", pairs, lanes)]
+    # Where multiple shooting ran and ended unconverged (the SQP reached a KKT point).
     stalled = [row["pair"] for row in runs[0]["pairs"] if row["result"] != "successful" and row["shooting"]]
     print("unconverged after multiple shooting:", stalled, flush=True)
     if stalled:
-        runs += [run_variant(name, pairs, stalled) for name in ("retry", "stall_only")]
+        runs += [run_variant(name, pairs, stalled) for name in ("default", "stall_only")]
     for run in runs:
         print(f"{run['variant']}: {run['converged']} of {len(run['pairs'])} converged, {run['seconds']} s "
               f"({run['compile_seconds']} s XLA compile)")

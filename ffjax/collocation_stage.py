@@ -153,10 +153,10 @@ class CollocationStage:
     # ``retry_segments`` graded segments from the same SQP point (0: never; more than
     # ``segments``): the most, not above it and above ``segments``, that divide the solve's
     # ``steps`` (``_retry_segments``; none: no retry).  For planar's one segment (single
-    # shooting, whose sensitivity floor some extremals lie below: 7 of 193 stage lanes of
-    # the 1,000-pair study, seed 0, stopped at max |r| 2.5e-8 to 8e-5 after 100 + 60 trials,
-    # 36-202 s each, 2026-12-21; with 8 segments 4 of 4 such lanes measured converged,
-    # ``benchmarks/stage_retry_bench.py``, README).  Off by default until measured on all.
+    # shooting, whose sensitivity floor some extremals lie below: 6 of the 193 stage lanes
+    # of the 1,000-pair study, seed 0, stopped at max |r| 1.2e-7 to 8.1e-5 after 100 + 60
+    # trials, 2026-12-21; on 8 segments all 6 converged, residuals 2e-13 to 8e-10,
+    # ``benchmarks/stage_retry_bench.py``, README): on for planar (``default_stage``).
     retry_segments: int = 0
 
     def __post_init__(self):
@@ -184,15 +184,17 @@ class CollocationStage:
 # intervals reached the 100-interval extremals to 1e-8 (mesh error 1e-6 to 2e-5) and single
 # shooting from its costates converged in 2-3 iterations; the stage took 25.8-37.6 s
 # compiled for the five against 75.6 s with the defaults (100 intervals, 40 segments).
-PLANAR_INTERVALS, PLANAR_SEGMENTS = 25, 1
+# Where that one segment ends unconverged, the retry runs on 8 (``retry_segments``).
+PLANAR_INTERVALS, PLANAR_SEGMENTS, PLANAR_RETRY_SEGMENTS = 25, 1, 8
 
 
 def default_stage(system) -> CollocationStage:
     """The stage's options where the solve gives none (``SingleShooting.collocation_stage =
     None``): ``CollocationStage()`` (tuned on lemur4) for a spatial system, a 25-interval
-    SQP and one shooting segment for a planar one."""
+    SQP and one shooting segment (a retry on 8) for a planar one."""
     if system.planar:
-        return CollocationStage(collocation=co.Collocation(intervals=PLANAR_INTERVALS), segments=PLANAR_SEGMENTS)
+        return CollocationStage(collocation=co.Collocation(intervals=PLANAR_INTERVALS), segments=PLANAR_SEGMENTS,
+                                retry_segments=PLANAR_RETRY_SEGMENTS)
     return CollocationStage()
 
 

@@ -528,7 +528,7 @@ def test_retry_segments_divide_the_steps():
         divisors = [j for j in range(stage.segments + 1, stage.retry_segments + 1) if steps % j == 0]
         assert k == (max(divisors) if divisors else 0)
     assert [cs._retry_segments(stage, n) for n in (200, 100, 150, 101)] == [8, 5, 6, 0]
-    assert cs._retry_segments(cs.default_stage(SYSTEM), 200) == 0  # off by default
+    assert cs._retry_segments(cs.default_stage(SYSTEM), 200) == cs.PLANAR_RETRY_SEGMENTS == 8
 
 
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
@@ -543,13 +543,14 @@ def test_stage_options_are_checked(field, value):
 
 
 def test_default_stage_follows_the_system():
-    """Options without a stage get the system's (a coarse mesh and one segment for planar2,
-    the lemur4-tuned defaults for a spatial system); given options are kept."""
+    """Options without a stage get the system's (a coarse mesh and one segment, a retry on
+    eight, for planar2; the lemur4-tuned defaults for a spatial system); given options are kept."""
     from ffjax.system import lemur4
 
     planar = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, fs.SingleShooting()).config.collocation_stage
     assert planar == cs.default_stage(SYSTEM)
-    assert (planar.collocation.intervals, planar.segments) == (cs.PLANAR_INTERVALS, cs.PLANAR_SEGMENTS)
+    assert ((planar.collocation.intervals, planar.segments, planar.retry_segments)
+            == (cs.PLANAR_INTERVALS, cs.PLANAR_SEGMENTS, cs.PLANAR_RETRY_SEGMENTS))
     spatial = fs._Static(Constant(lemur4()), 4.0, torque_norm, None, fs.SingleShooting()).config.collocation_stage
     assert spatial == cs.CollocationStage() and spatial.retry_segments == 0
     # Multiple shooting's RK4 grid is the solve's: refused before any computation.
