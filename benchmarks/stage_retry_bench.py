@@ -2,15 +2,15 @@
 ``no_retry`` (the stage without ``CollocationStage.retry_segments``) against ``default``
 (``collocation_stage.default_stage``: once more on 8 graded segments from the same SQP
 point) and ``stall_only`` (no retry; a stall test of 20 trials on the exact-Jacobian solve).
-(Before 2026-12-21 the default had no retry: ``stage_retry_bench_cpu_e9503bb.json`` names
+(Until be1d7e4 the default had no retry: ``stage_retry_bench_cpu_e9503bb.json`` names
 it ``default`` and the retry with the stall test ``retry``.)
 
     PYTHONPATH=. .venv/bin/python benchmarks/stage_retry_bench.py [--n 1000] [--seed 0] [--lanes 12 345]
 
 Without ``--lanes`` it finds the stage's lanes of the study ``ffjax study --n N --seed S``
 itself: the pairs that single shooting and the continuation do not solve
-(``SingleShooting(collocation="never")`` on all of them, one call).  The default stage
-``no_retry`` runs on every such lane; the other variants on those where it reached a KKT
+(``SingleShooting(collocation="never")`` on all of them, one call).  ``no_retry`` runs
+on every such lane; the other variants on those where it reached a KKT
 point and its multiple shooting ended unconverged.  Each variant runs the stage
 (``solve_by_collocation``, with the record's open-loop replay check) one lane after
 another in this process; per lane: result, residual, LM + SQP iterations, segments, RK4
