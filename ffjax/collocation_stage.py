@@ -184,17 +184,19 @@ class CollocationStage:
 # intervals reached the 100-interval extremals to 1e-8 (mesh error 1e-6 to 2e-5) and single
 # shooting from its costates converged in 2-3 iterations; the stage took 25.8-37.6 s
 # compiled for the five against 75.6 s with the defaults (100 intervals, 40 segments).
-# Where that one segment ends unconverged, the retry runs on 8 (``retry_segments``).
+# Where that one segment ends unconverged, the retry runs on 8 (``retry_segments``).  No
+# mesh continuation (``coarse_factor = 1``): the default 4 does not divide 25, which skipped
+# it with a warning on every such lane.
 PLANAR_INTERVALS, PLANAR_SEGMENTS, PLANAR_RETRY_SEGMENTS = 25, 1, 8
 
 
 def default_stage(system) -> CollocationStage:
     """The stage's options where the solve gives none (``SingleShooting.collocation_stage =
     None``): ``CollocationStage()`` (tuned on lemur4) for a spatial system, a 25-interval
-    SQP and one shooting segment (a retry on 8) for a planar one."""
+    SQP and one shooting segment (a retry on 8, no mesh continuation) for a planar one."""
     if system.planar:
         return CollocationStage(collocation=co.Collocation(intervals=PLANAR_INTERVALS), segments=PLANAR_SEGMENTS,
-                                retry_segments=PLANAR_RETRY_SEGMENTS)
+                                retry_segments=PLANAR_RETRY_SEGMENTS, coarse_factor=1)
     return CollocationStage()
 
 

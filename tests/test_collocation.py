@@ -551,6 +551,8 @@ def test_default_stage_follows_the_system():
     assert planar == cs.default_stage(SYSTEM)
     assert ((planar.collocation.intervals, planar.segments, planar.retry_segments)
             == (cs.PLANAR_INTERVALS, cs.PLANAR_SEGMENTS, cs.PLANAR_RETRY_SEGMENTS))
+    # Its mesh continuation is off rather than skipped with a warning at every pair.
+    assert planar.coarse_factor == 1 or planar.collocation.intervals % planar.coarse_factor == 0
     spatial = fs._Static(Constant(lemur4()), 4.0, torque_norm, None, fs.SingleShooting()).config.collocation_stage
     assert spatial == cs.CollocationStage() and spatial.retry_segments == 0
     # Multiple shooting's RK4 grid is the solve's: refused before any computation.
