@@ -13,8 +13,11 @@ from ffjax import shooting
 from ffjax import solution as fs
 from ffjax.system import planar2
 
-# Module fixtures compile once: keep this file on one pytest-xdist worker.
-pytestmark = pytest.mark.xdist_group("multiple_shooting")
+# Module fixtures compile once: keep this file on one pytest-xdist worker.  No persistent
+# cache writes (nothing else reads these programs): jax 0.10.2's CPU runtime segfaulted in
+# the cache write of ``test_jacobian_matches_forward_mode``'s ``jacfwd`` program in two of
+# three clean-clone suite runs (7057547, bbf40e5; the rerun absorbed both).
+pytestmark = [pytest.mark.xdist_group("multiple_shooting"), pytest.mark.usefixtures("no_persistent_cache_writes")]
 
 SYSTEM = planar2()
 START, GOAL = np.array([0.5, 0.3]), np.array([0.8, 0.6])
@@ -22,7 +25,7 @@ STEPS, SEGMENTS = 100, 10
 
 
 @pytest.fixture(scope="module")
-def extremal():
+def extremal(no_persistent_cache_writes):
     sol = fs.solve(SYSTEM, START, GOAL, 4.0, solver=fs.SingleShooting(steps=STEPS, reference_steps=50))
     assert bool(sol.converged)
     x0 = fs.validate_pairs(SYSTEM, START[None], GOAL[None], 4.0)[0]
