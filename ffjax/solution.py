@@ -213,7 +213,11 @@ def make_problem(system: System, x0, goal, duration, cost=ocp.torque_norm, cost_
 @dataclasses.dataclass(frozen=True)
 class _Static:
     system: Constant
-    duration: float
+    # The time of motion as a compile-time constant, or None where the stages take it as a
+    # traced argument (``ffjax.solve``: every call with another time of motion, or a batch
+    # whose first pair's is another, would otherwise compile every stage again: 41-56 s
+    # each on the 2-core CPU, 2026-12-22).
+    duration: float | None
     cost: object
     cost_is_quadratic: bool | None
     config: SingleShooting
@@ -233,6 +237,8 @@ class _Static:
                                  f"stage's segments ({stage.segments})")
 
     def problem(self, x0, goal, goal_velocity=None, duration=None) -> ocp.Problem:
+        if duration is None and self.duration is None:
+            raise TypeError("this stage takes the time of motion as an argument (_Static.duration is None)")
         return make_problem(self.system.value, x0, goal, self.duration if duration is None else duration, self.cost,
                             self.cost_is_quadratic, goal_velocity, self.wrench)
 
@@ -475,18 +481,14 @@ def solve(system: System, start, goal, duration=4.0, *, solver: SingleShooting =
     return jax.tree.map(lambda a: a[0], sol) if single else sol
 
 
-def _durations_arg(durations, default: float):
-    """Per-pair durations for the stages, or None when all equal the static default."""
-    return None if np.all(durations == default) else jnp.asarray(durations)
-
-
 def _solve_batch(system, x0, starts, goals, durations, config, cost, quad, *, goal_velocities=None,
                  initial_velocities=None, wrench=ocp.no_wrench) -> Solution:
     """The whole pipeline for a batch (validated inputs).  ``durations``: a number or (B,)."""
     b = x0.shape[0]
     durations = np.broadcast_to(np.asarray(durations, dtype=np.float64), (b,))
-    static = _Static(Constant(system), float(durations[0]), cost, quad, config, mesh=pairs_mesh())
-    dur = _durations_arg(durations, static.duration)
+    # The durations are traced: one compilation for every time of motion.
+    static = _Static(Constant(system), None, cost, quad, config, mesh=pairs_mesh())
+    dur = jnp.asarray(durations)
     paper = _solve_paper_problem(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), dur)
     extras = goal_velocities is not None or initial_velocities is not None or wrench is not ocp.no_wrench
     if not extras:

@@ -61,6 +61,39 @@ def test_batch_lanes_independent_of_their_companions(batch):
         np.testing.assert_allclose(np.asarray(alone.unknowns[0]), np.asarray(batch.unknowns[i]), rtol=1e-10, atol=1e-12)
 
 
+def test_another_time_of_motion_compiles_nothing_again(batch):
+    """The time of motion is a traced argument of every stage: the batch at another time,
+    or with a time per pair, reuses the fixture's programs (before, each new time compiled
+    every stage again, 41-56 s on the 2-core CPU), and a longer time lowers the cost."""
+    compiles = []  # programs not found in memory: compiled, or looked up in the persistent cache
+
+    def compiled(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    def looked_up(event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(compiled)
+    jax.monitoring.register_event_listener(looked_up)
+    try:
+        longer = fs.solve(SYSTEM, STARTS, GOALS, 5.0, solver=CONFIG)
+        mixed = fs.solve(SYSTEM, STARTS, GOALS, [5.0, 4.0, 4.0, 4.0], solver=CONFIG)
+        jax.block_until_ready((longer, mixed))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(compiled)
+        jax.monitoring.unregister_event_listener(looked_up)
+    assert compiles == []
+    at4, at5, per_pair = batch.to_dicts(), longer.to_dicts(), mixed.to_dicts()
+    for i in (0, 2, 3):
+        assert at5[i]["converged"] and at5[i]["cost_optimal"] < at4[i]["cost_optimal"]
+    assert float(mixed.duration[0]) == 5.0 and float(mixed.duration[2]) == 4.0
+    assert per_pair[0]["cost_optimal"] == pytest.approx(at5[0]["cost_optimal"], rel=1e-12)
+    for i in (2, 3):
+        assert per_pair[i]["cost_optimal"] == pytest.approx(at4[i]["cost_optimal"], rel=1e-12)
+
+
 def _forward_numpy(system):
     f = jax.jit(lambda q, qd, u: dyn.forward_dynamics(system, q, qd, u))
     n = system.n_q
