@@ -200,13 +200,26 @@ class LevenbergMarquardt:
     # study pair 15's multiple shooting (central differences, 1,600 steps) went from max |r|
     # 3.3e-5 to 2.9e-5 in 34 trials, each full step 100x worse; with 20-trial windows it
     # stopped at trial 60 (README).  Off by default: on planar2 batches every setting that
-    # saved more than 6 % of the iterations lost pairs (``benchmarks/stall_bench.py``).
+    # saved more than 6 % of the iterations lost pairs (``benchmarks/root_variants_bench.py``).
     stall_trials: int = 0
     stall_factor: float = 0.5
+    # Broyden updates (0: off): after an accepted trial the Jacobian is updated by Broyden's
+    # rank-one formula from the step and the change of the residual instead of being
+    # recomputed, so such a trial costs one integration instead of ``2 n_q + 1``.  The full
+    # Jacobian is computed again at the current point where a trial with an updated
+    # Jacobian is rejected, and at the trial after ``broyden`` updates in a row.  The
+    # residual, hence every reported number and the converged test, is exact either way.
+    # It saves work only where the lanes run one at a time (a CPU's ``shoot_group`` 1):
+    # under ``vmap`` both branches of its ``lax.cond`` run.
+    broyden: int = 0
 
     def __post_init__(self):
-        if not (isinstance(self.stall_trials, int) and not isinstance(self.stall_trials, bool) and self.stall_trials >= 0):
-            raise ValueError(f"LevenbergMarquardt.stall_trials must be an integer >= 0, got {self.stall_trials!r}")
+        for name in ("stall_trials", "broyden"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+                raise ValueError(f"LevenbergMarquardt.{name} must be an integer >= 0, got {value!r}")
+        if self.broyden and (self.stall_trials or self.lazy_jacobian):
+            raise ValueError("LevenbergMarquardt.broyden does not combine with stall_trials or lazy_jacobian")
         if not 0.0 < self.stall_factor <= 1.0:
             raise ValueError(f"LevenbergMarquardt.stall_factor must be in (0, 1], got {self.stall_factor!r}")
 
@@ -281,6 +294,8 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
 
     def body(s):
         z_t = s["z"] + s["alpha"] * s["step"]
+        if solver.broyden:
+            return broyden_body(s, z_t)
         r_t, j_t = (fun(z_t), None) if solver.lazy_jacobian else fun_and_jac(z_t)
         f, f_t = s["r"] @ s["r"], r_t @ r_t
         first = s["it"] == 0
@@ -325,10 +340,56 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
         return dict(z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=it,
                     stalled=~done & ((mu > 1e16) | no_progress), done=done, res_check=res_check)
 
+    def broyden_body(s, z_t):
+        """One trial with Broyden updates (``solver.broyden``): the full Jacobian only where
+        ``s["exact"]`` asks for it; a refresh trial (``s["refresh"]``) is the current point
+        itself, evaluated with its full Jacobian and accepted."""
+        r_t, j_t = jax.lax.cond(s["exact"], lambda: fun_and_jac(z_t), lambda: (fun(z_t), jnp.zeros((n, n), dtype)))
+        f, f_t = s["r"] @ s["r"], r_t @ r_t
+        first = s["it"] == 0
+        sufficient = (1.0 - 1e-4 * s["alpha"]) if solver.line_search else 1.0
+        accept = first | s["refresh"] | (jnp.isfinite(f_t) & (f_t < sufficient * f))
+        dz, dr = z_t - s["z"], r_t - s["r"]
+        updated = s["j"] + jnp.outer(dr - s["j"] @ dz, dz) / jnp.maximum(dz @ dz, jnp.finfo(dtype).tiny)
+        j = jnp.where(accept, jnp.where(s["exact"], j_t, updated), s["j"])
+        fresh = jnp.where(accept, s["exact"], s["fresh"])
+        updates = jnp.where(accept, jnp.where(s["exact"], 0, s["updates"] + 1), s["updates"])
+        z = jnp.where(accept, z_t, s["z"])
+        r = jnp.where(accept, r_t, s["r"])
+        res = jnp.max(jnp.abs(r))
+        done = (res <= solver.tol) | ~jnp.all(jnp.isfinite(r))
+        it = s["it"] + 1
+        # A trial rejected with an updated Jacobian: the next trial is a refresh at ``z``.
+        refresh = ~accept & ~s["fresh"]
+        if solver.line_search:
+            give_up_line = ~accept & ~refresh & (s["alpha"] < 0.1)
+            mu = jnp.where(accept & ~s["refresh"], jnp.maximum(0.1 * s["mu"], mu_min),
+                           jnp.where(give_up_line, jnp.maximum(100.0 * s["mu"], 1e-6), s["mu"]))
+            fac = s["fac"]
+            new_dir = accept | give_up_line
+            alpha = jnp.where(new_dir | refresh, 1.0, 0.5 * s["alpha"])
+        else:
+            rho = (f - f_t) / jnp.maximum(s["predicted"], 1e-300)
+            grow = accept & ~first & ~s["refresh"]
+            mu = jnp.where(grow, s["mu"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
+                           jnp.where(accept | refresh, s["mu"], s["mu"] * s["fac"]))
+            fac = jnp.where(accept, 2.0, jnp.where(refresh, s["fac"], 2.0 * s["fac"]))
+            new_dir = ~refresh
+            alpha = jnp.ones_like(s["alpha"])
+        if solver.log_trials:
+            jax.debug.callback(_log_trial, s["it"], jnp.max(jnp.abs(r_t)), res, accept, mu)
+        step = jnp.where(refresh, jnp.zeros_like(s["step"]), jnp.where(new_dir, direction(j, r, mu), s["step"]))
+        predicted = -(2.0 * (j.T @ r) @ step + jnp.sum((j @ step) ** 2))
+        exact = refresh | (accept & (updates >= solver.broyden))
+        return dict(s, z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=it,
+                    stalled=~done & (mu > 1e16), done=done, exact=exact, refresh=refresh, fresh=fresh, updates=updates)
+
     init = dict(z=z0, r=jnp.full((n,), jnp.inf, dtype), j=jnp.zeros((n, n), dtype), step=jnp.zeros((n,), dtype),
                 alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), fac=jnp.asarray(2.0, dtype),
                 predicted=jnp.zeros((), dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
                 done=jnp.asarray(False), res_check=jnp.asarray(jnp.inf, dtype))
+    if solver.broyden:
+        init.update(exact=jnp.asarray(True), refresh=jnp.asarray(False), fresh=jnp.asarray(True), updates=jnp.asarray(0))
     s = jax.lax.while_loop(cond, body, init)
     # ``it`` counts residual-and-Jacobian evaluations; the first is at the guess.
     return _finish(s["z"], s["r"], s["it"] - 1, s["stalled"], solver.tol)

@@ -1,6 +1,7 @@
-"""The Levenberg-Marquardt root finder's progress check (``stall_trials``), on linear
-systems whose supplied Jacobian is wrong by a known factor: each near-Newton step then
-shrinks the residual by a known rate, so when the check must stop the solve is known."""
+"""The Levenberg-Marquardt root finder's options: the progress check (``stall_trials``), on
+linear systems whose supplied Jacobian is wrong by a known factor (each near-Newton step then
+shrinks the residual by a known rate, so when the check must stop the solve is known), the
+lazy Jacobian, and Broyden updates (``broyden``) on a nonlinear system."""
 
 import jax
 import jax.numpy as jnp
@@ -83,3 +84,51 @@ def test_lazy_jacobian_is_not_evaluated_where_the_solve_ends(rate, stall, cap, j
     jax.block_until_ready(root.z)
     assert len(calls) == jacobians
     assert int(root.iterations) == jacobians
+
+
+def _nonlinear(z):
+    """A square nonlinear system with one root near the start (its Jacobian is not constant,
+    so Broyden's rank-one updates are approximations)."""
+    return jnp.array([jnp.exp(z[0]) - 2.0 + 0.1 * z[1], z[1] ** 3 + z[1] - z[0] - 1.0, jnp.sin(z[2]) + z[2] - 0.5 * z[0]])
+
+
+@pytest.mark.parametrize("line_search", [True, False])
+def test_broyden_updates_reach_the_same_root_with_fewer_full_jacobians(line_search):
+    calls = []
+
+    def fun_and_jac(z):
+        jax.debug.callback(lambda: calls.append(1))
+        return shooting.value_and_jacobian(_nonlinear, z)
+
+    z0 = jnp.array([0.2, 0.3, 0.1])
+    damping = 1e-10 if line_search else 1e-6
+    exact = shooting.levenberg_marquardt(_nonlinear, z0, shooting.LevenbergMarquardt(
+        initial_damping=damping, line_search=line_search, tol=1e-12), fun_and_jac)
+    jax.block_until_ready(exact.z)
+    exact_calls, calls[:] = len(calls), []
+    broyden = shooting.levenberg_marquardt(_nonlinear, z0, shooting.LevenbergMarquardt(
+        initial_damping=damping, line_search=line_search, tol=1e-12, broyden=8), fun_and_jac)
+    jax.block_until_ready(broyden.z)
+    assert int(exact.result) == int(broyden.result) == shooting.RESULTS.successful
+    assert float(jnp.max(jnp.abs(_nonlinear(broyden.z)))) <= 1e-12
+    assert float(jnp.max(jnp.abs(broyden.z - exact.z))) <= 1e-10
+    # Exact mode: one full Jacobian per trial.  Broyden: the guess's, then updates (and a
+    # refresh where an updated Jacobian's trial is rejected): fewer than its trials.
+    assert exact_calls == int(exact.iterations) + 1
+    assert 1 <= len(calls) < int(broyden.iterations) + 1
+
+
+def test_broyden_with_the_exact_jacobian_of_a_linear_system_is_newton():
+    # The update of an exact Jacobian of a linear map is zero: one step, as without it.
+    fun = lambda z: A @ z - B  # noqa: E731
+    solver = shooting.LevenbergMarquardt(initial_damping=1e-14, broyden=8)
+    root = shooting.levenberg_marquardt(fun, jnp.zeros(3), solver, lambda z: (fun(z), A))
+    assert int(root.result) == shooting.RESULTS.successful
+    assert int(root.iterations) == 1
+
+
+@pytest.mark.parametrize("options", [dict(broyden=-1), dict(broyden=2.5), dict(broyden=4, stall_trials=5),
+                                     dict(broyden=4, lazy_jacobian=True)])
+def test_bad_broyden_options_are_refused(options):
+    with pytest.raises(ValueError, match="broyden"):
+        shooting.LevenbergMarquardt(**options)
