@@ -17,23 +17,34 @@ import jax  # noqa: E402
 # Entry points enable float64; the library never does at import.
 jax.config.update("jax_enable_x64", True)
 
-# Compiled programs are cached between runs of the suite (first run compiles), one cache
-# folder per pytest-xdist worker: jax's cache writes an entry in place (no lock unless a
-# size limit is set), so a second process reading that entry mid-write deserializes a
-# partial executable.  Subprocesses (the CLI and notebook tests) inherit the worker's
-# folder through the environment; the worker waits on them, so no two processes ever
-# share a folder at the same time.
+# The persistent compilation cache is for the subprocesses (the command line, a study's
+# processes, notebook 01): one folder per pytest-xdist worker, named to them through the
+# environment, so the runs of one test file read what the first compiled.  jax's cache
+# writes an entry in place (no lock unless a size limit is set), so a second process reading
+# that entry mid-write would deserialize a partial executable; the worker waits on its
+# subprocesses, so no two processes ever share a folder at the same time.
 CACHE_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".jax_cache",
                                          os.environ.get("PYTEST_XDIST_WORKER", "main")))
 os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
-jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# The workers themselves use none (``FFJAX_SUITE_WORKER_CACHE=1`` turns it on, for warm
+# reruns on a developer's machine): jax 0.10.2's CPU runtime has segfaulted inside its cache
+# writes and once a read in five clean-clone runs (tests/run_suite.sh reran those tests),
+# and in a clean clone a worker's cache saved 477 s of compilation in all (2026-12-22,
+# commit 9cbbfe2), 432 s of it programs that one test compiled again and again (the
+# re-integration of test_direct.py, now one compiled function; free_time's scan at other
+# times of motion, now traced; both found in memory since).
+if os.environ.get("FFJAX_SUITE_WORKER_CACHE") == "1":
+    jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+else:
+    jax.config.update("jax_enable_compilation_cache", False)
 
 
 @contextlib.contextmanager
 def persistent_cache_writes_off():
-    """Compile in memory only inside the block.  jax 0.10.2 (CPU) has aborted or segfaulted
+    """Compile in memory only inside the block (it matters where the workers use the cache,
+    ``FFJAX_SUITE_WORKER_CACHE=1``).  jax 0.10.2 (CPU) has aborted or segfaulted
     inside its persistent-cache write (``compilation_cache.put_executable_and_time``) in
     long-lived workers: twice for the collocation stage's executables, once (2026-12-21,
     a clean clone) for notebook 03's homotopy run in the worker's interpreter.  (The

@@ -45,9 +45,13 @@ def test_direct_states_satisfy_the_dynamics(case):
         return ocp.dynamics(p, x, jnp.stack([jnp.interp(t, res.t, res.u[:, j]) for j in range(res.u.shape[1])]), t)
 
     from ffjax.integrate import rk4
+
+    # One compiled interval, called for each (op by op, each call compiled a program of
+    # its own: 39 of them, 340 s of compilation on the 2-core CPU without the cache).
+    interval = jax.jit(lambda x, t0, t1: rk4(rhs, x, t0, t1, 4 * OPTIONS.substeps))
     xs = [p.x0]
     for k in range(OPTIONS.knots - 1):
-        xs.append(rk4(rhs, xs[-1], k * h, (k + 1) * h, 4 * OPTIONS.substeps))
+        xs.append(interval(xs[-1], k * h, (k + 1) * h))
     defect = float(jnp.max(jnp.abs(jnp.stack(xs) - res.x)))
     assert defect < 1e-7, defect
 
