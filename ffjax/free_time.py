@@ -158,7 +158,8 @@ def solve_free_time(system: System, start, goal=None, *, time_weight: float, tim
     goals0, gv0 = goals_at(time_guess)
     fixed = fs.solve(system, starts, goals0, time_guess, solver=solver, cost=cost, goal_velocity=gv0)
     x0 = jnp.asarray(fs.validate_pairs(system, starts, goals0, time_guess))
-    static = fs._Static(Constant(system), float(time_guess), cost, None, solver)
+    # The time of motion traced (every stage below is given it), as `fs.solve` passes it.
+    static = fs._Static(Constant(system), None, cost, None, solver)
     w = float(time_weight)
 
     def conditions(z, t):  # with targets, ``_conditions`` takes the goals at ``t`` from them

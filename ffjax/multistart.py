@@ -54,14 +54,16 @@ def solve_multistart(system: System, start, goal, duration: float = 4.0, *, n_st
     rng = np.random.default_rng(seed)
     z0 = np.repeat(z_star, n_starts, axis=0) * (1.0 + spread * rng.standard_normal((b * n_starts, z_star.shape[1])))
     rep = lambda a: jnp.asarray(np.repeat(np.asarray(a), n_starts, axis=0))  # noqa: E731
-    static = fs._Static(Constant(system), float(duration), cost, None, solver)
+    # The time of motion traced, as ``fs.solve`` passes it: the default solve's programs.
+    static = fs._Static(Constant(system), None, cost, None, solver)
+    dur = jnp.full((b * n_starts,), float(duration))
     robust = dataclasses.replace(static, config=dataclasses.replace(solver, root=solver.robust_root))
-    root = fs._shoot(rep(x0), rep(goals), jnp.asarray(z0), robust)  # the continuation's compiled stage
+    root = fs._shoot(rep(x0), rep(goals), jnp.asarray(z0), robust, None, dur)  # the continuation's compiled stage
     out = dict(z=np.asarray(root.z), residual=np.asarray(root.residual), result=np.asarray(root.result),
                iterations=np.asarray(root.iterations), path=np.full(b * n_starts, 3),
                singular=np.repeat(np.asarray(default.reference_singular), n_starts),
                cost_straight=rep(default.cost_straight), peak_straight=rep(default.peak_torque_straight))
-    tried = fs._record(static, out, rep(x0), rep(goals), None, None)  # the default solve's finalize
+    tried = fs._record(static, out, rep(x0), rep(goals), None, dur)  # the default solve's finalize
     conv = np.asarray(tried.converged).reshape(b, n_starts)
     costs = np.where(conv, np.asarray(tried.cost_optimal).reshape(b, n_starts), np.inf)
     d_cost = np.where(np.asarray(default.converged), np.asarray(default.cost_optimal), np.inf)

@@ -29,9 +29,9 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
 # The workers themselves use none (``FFJAX_SUITE_WORKER_CACHE=1`` turns it on, for warm
 # reruns on a developer's machine): jax 0.10.2's CPU runtime has segfaulted inside its cache
-# writes and once a read in five clean-clone runs (tests/run_suite.sh reran those tests),
+# writes, and once in a read, in seven clean-clone runs (tests/run_suite.sh reran those tests),
 # and in a clean clone a worker's cache saved 477 s of compilation in all (2026-12-22,
-# commit 9cbbfe2), 432 s of it programs that one test compiled again and again (the
+# commit 9cbbfe2), 432 s of it programs that two tests compiled again and again (the
 # re-integration of test_direct.py, now one compiled function; free_time's scan at other
 # times of motion, now traced; both found in memory since).
 if os.environ.get("FFJAX_SUITE_WORKER_CACHE") == "1":
