@@ -10,9 +10,13 @@ subprocess (peak RSS per method from ``getrusage``):
 
 * ``ffjax``: ``benchmarks/ffjax_staged.py`` (the stages of ``ffjax.solve``, 200 RK4
   steps, one CPU device per core and one OpenBLAS thread, as the command line runs), per
-  batch size: first call (compile + run), then two timed runs (one from 1,000 pairs);
-  the fast path alone (robust mode off) at ``--sizes``, the default solver (robust mode
-  on, as ``ffjax study``) at ``--robust-sizes`` (default: the largest size).
+  batch size: first call (compile + run), then two timed runs (one for the fast path
+  from 1,000 pairs; none for the default solver from 1,000 pairs, whose run time is then
+  its first call less jax's compile events during it, an hour saved); the fast path alone
+  (robust mode and collocation stage off) at ``--sizes``, the default solver (robust mode
+  and collocation stage on, as ``ffjax study``) at ``--robust-sizes`` (default: the
+  largest size).  Every ffjax record also keeps the compile events' sum of its first call
+  (``compile_events_s``) beside the first call less the run (``compile_s``).
 * ``scipy``: ``benchmarks/scipy_bvp.py`` (solve_bvp, tol 1e-6, on ffjax's jitted necessary
   conditions), one pair at a time.
 * ``casadi``: ``benchmarks/casadi_collocation.py`` (Hermite-Simpson, 100 intervals, IPOPT,
@@ -56,15 +60,19 @@ def work_ffjax(pairs, batch, steps, repeats, robust=False):
     from ffjax import solution as fs
     from ffjax.system import planar2
 
-    cfg = fs.SingleShooting(steps=steps, robust=robust)
+    # The default solver (robust mode and collocation stage), or the fast path alone.
+    cfg = fs.SingleShooting(steps=steps) if robust else fs.SingleShooting(steps=steps, robust=False, collocation="never")
     sub = pairs[:batch]
     runs = []
     for _ in range(1 + repeats):
         out, tm = timed_solve(planar2(), sub[:, :2], sub[:, 2:], 4.0, cfg)
         runs.append(tm)
-    run_s = [r["total"] for r in runs[1:]]
+    # Without repeats: the first call less jax's compile events during it.
+    run_s = [r["total"] for r in runs[1:]] or [runs[0]["total"] - runs[0]["compile"]]
     return dict(method="ffjax", batch=batch, steps=steps, robust=robust, devices=jax.device_count(), first_call_s=runs[0]["total"],
-                compile_s=runs[0]["total"] - min(run_s), run_s=run_s, stages_first=runs[0], stages_run=runs[-1],
+                compile_s=runs[0]["total"] - min(run_s), compile_events_s=runs[0]["compile"],
+                run_s_from=("repeated calls" if repeats else "first call less its compile events"),
+                run_s=run_s, stages_first=runs[0], stages_run=runs[-1], n_collocation=out["n_collocation"],
                 per_pair_s=min(run_s) / batch, pairs_per_s=batch / min(run_s),
                 converged=int(out["converged"].sum()), max_shoot_iterations=int(out["shoot_iterations"].max()),
                 median_shoot_iterations=float(np.median(out["shoot_iterations"])),
@@ -237,7 +245,8 @@ def main():
     robust_sizes = [max(args.sizes)] if args.robust_sizes is None else args.robust_sizes
     for b, robust in [(b, False) for b in args.sizes] + [(b, True) for b in robust_sizes]:
         res["methods"].append(run_worker(["--method", "ffjax", "--pairs", pf, "--batch", str(b), "--steps", str(args.steps),
-                                          "--repeats", str(args.repeats if b < 1000 else 1)] + (["--robust"] if robust else []),
+                                          "--repeats", str(args.repeats if b < 1000 else (0 if robust else 1))]
+                                         + (["--robust"] if robust else []),
                                          f"ffjax{b}" + ("_robust" if robust else ""), tmp))
         save()
 
@@ -278,14 +287,17 @@ def write_markdown(res):
         diff = f"{same.max() if same.size else float('nan'):.2g}" + (f" ({other} at another extremal)" if other else "")
         lines.append(f"| {name} | {n} | {m['converged']} | {setup:.1f} | {m['per_pair_s']:.4g}{spread} | {m['pairs_per_s']:.3g} | "
                      f"{best / m['pairs_per_s']:.3g} | {diff} | {m['peak_rss_gib']:.2f} |")
-    lines += ["", "ffjax stage split (last timed run, s):", "",
-              "| batch | solver | host (IK, checks) | prepare (straight line + guess) | shoot | continuation | finalize | total | max / median LM iterations (fast path) |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "ffjax stage split (last timed run, s; the first call, compilation included, where no run was repeated):", "",
+              "| batch | solver | host (IK, checks) | prepare (straight line + guess) | shoot | continuation | collocation stage | finalize | total | compile events of the first call | max / median LM iterations (fast path) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m in ff:
         s = m["stages_run"]
-        solver = f"default ({m.get('n_continuation', 0)} lanes continued)" if m.get("robust") else "fast path"
+        solver = (f"default ({m.get('n_continuation', 0)} lanes past the fast path, {m.get('n_collocation', 0)} solved by the stage)"
+                  if m.get("robust") else "fast path")
+        events = m.get("compile_events_s")
         lines.append(f"| {m['batch']} | {solver} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s.get('continuation', 0.0):.3g} | "
-                     f"{s['finalize']:.3g} | {s['total']:.3g} | {m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
+                     f"{s.get('collocation', 0.0):.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
+                     f"{'' if events is None else format(events, '.3g')} | {m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
     notes = os.path.join(RESULTS, "compare_notes.md")  # hand-written reading of the numbers
     if os.path.exists(notes):
         with open(notes) as fh:
