@@ -259,7 +259,7 @@ def write_markdown(res):
     lines = [f"# ffjax vs solve_bvp vs CasADi + IPOPT, planar2, T = 4 s", "",
              f"{res['date']}, {res['machine']}, Python {res['python']}, jax {res['jax']}, float64.  Command: `{res['command']}`.", "",
              "Same regular planar2 pairs for every method (straight line regular); times include each method's "
-             "straight-line reference and guess; compile/setup apart.  Cost agreement: max relative difference "
+             "straight-line reference and guess; compile/setup apart (ffjax: jax's compile events during its first call).  Cost agreement: max relative difference "
              f"from ffjax's cost_optimal (batch {big['batch']}{', default solver' if big.get('robust') else ''}, "
              f"{big['steps']} RK4 steps) over the pairs both converged to the same extremal (costs within "
              f"{ANOTHER_EXTREMUM:g} relative; the pairs further apart, at another extremal, are counted).", "",
@@ -274,7 +274,9 @@ def write_markdown(res):
             name = f"ffjax, batch {m['batch']}, " + ("default solver (robust mode on)" if m.get("robust") else "fast path only")
             if m.get("devices", 1) > 1:
                 name += f", {m['devices']} CPU devices"
-            n, setup = m["batch"], m["compile_s"]
+            # jax's compile events of the first call (the one measure every row has: the
+            # 1,000-pair default row runs once); the first call less a run where absent.
+            n, setup = m["batch"], m.get("compile_events_s", m["compile_s"])
             spread = f" ({min(m['run_s']) / m['batch']:.4g}-{max(m['run_s']) / m['batch']:.4g})"
         else:
             name = {"scipy_solve_bvp": "scipy solve_bvp (ffjax jnp callbacks, FD Jacobian, tol 1e-6)",
