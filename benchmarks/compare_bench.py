@@ -271,7 +271,7 @@ def write_markdown(res):
     best = big["pairs_per_s"]
     for m in ms:
         if m["method"] == "ffjax":
-            name = f"ffjax, batch {m['batch']}, " + ("default solver (robust mode on)" if m.get("robust") else "fast path only")
+            name = f"ffjax, batch {m['batch']}, " + ("default solver (robust mode and collocation stage)" if m.get("robust") else "fast path only")
             if m.get("devices", 1) > 1:
                 name += f", {m['devices']} CPU devices"
             # jax's compile events of the first call (the one measure every row has: the

@@ -5,11 +5,11 @@ stages of ``ffjax.solution`` (``_prepare``: straight line + guess, ``_shoot``: s
 shooting, ``_continuation``: the robust mode's lanes, ``_collocate_failed``: the collocation
 stage for the lanes those miss, ``_finalize``: trajectory, cost, open-loop check) so that
 each blocks on its result and adds its wall time to its stage (stages called inside
-another count as the outer one).  Host work (IK of the
-starts, validation, the converged test) is ``total`` minus the stages.  The first call for
-a batch size includes compilation; call again for run time.  ``compile`` in the times is the sum of jax's own compile events
-during the call (tracing, lowering to MLIR, the backend's compilation), so a single call
-gives its compile time apart too.  Nothing in ffjax changes: the wrappers and listener are
+another count as the outer one).  Host work (IK of the starts, validation, the converged
+test) is ``total`` minus the stages.  The first call for a batch size includes
+compilation; call again for run time.  ``compile`` in the times is the sum of jax's own
+compile events during the call (tracing, lowering to MLIR, the backend's compilation), so
+a single call gives its compile time apart too.  Nothing in ffjax changes: the wrappers and listener are
 removed when the call returns.
 """
 
