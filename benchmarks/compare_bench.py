@@ -25,7 +25,9 @@ subprocess (peak RSS per method from ``getrusage``):
 Every per-pair time includes the method's straight-line reference and guess.  The
 competitors solve pairs one after another, so their pairs/s does not depend on the number
 of pairs; it is measured on ``--competitor-pairs`` pairs.  Writes
-``benchmarks/results/compare_cpu.json`` and ``benchmarks/results/compare.md``.
+``benchmarks/results/compare_cpu.json`` and ``benchmarks/results/compare.md``
+(``compare_<tag>.json`` and ``compare_<tag>.md`` with another ``--tag``; ``--sizes`` with no
+size runs no fast-path row, e.g. ``--sizes --robust-sizes 1000`` for the default solver alone).
 """
 
 from __future__ import annotations
@@ -192,7 +194,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--intervals", type=int, default=100)
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[1, 10, 100], help="batch sizes of the fast path (none: no fast-path row)")
     ap.add_argument("--robust", action="store_true", help="worker: the default solver (robust mode on)")
     ap.add_argument("--robust-sizes", type=int, nargs="*", default=None,
                     help="batch sizes solved again with the default solver (robust mode on, as `ffjax study`); default: the largest size")
@@ -203,12 +205,15 @@ def main():
     args = ap.parse_args()
     if args.markdown_only:
         with open(os.path.join(RESULTS, f"compare_{args.tag}.json")) as fh:
-            return write_markdown(json.load(fh))
+            return write_markdown(json.load(fh), args.tag)
     if args.worker:
         return worker(args)
     from solve_bench import regular_pairs
 
-    n_pairs = max(max(args.sizes), args.competitor_pairs)
+    robust_sizes = args.robust_sizes if args.robust_sizes is not None else [max(args.sizes)] if args.sizes else []
+    if not (args.sizes or robust_sizes):
+        ap.error("no ffjax row: give --sizes or --robust-sizes")
+    n_pairs = max([*args.sizes, *robust_sizes, args.competitor_pairs])
     pairs = regular_pairs(n_pairs)
     tmp = os.path.join(RESULTS, f".compare_{args.tag}")
     os.makedirs(tmp, exist_ok=True)
@@ -226,7 +231,7 @@ def main():
         with open(out_json, "w") as fh:
             json.dump(res, fh, indent=2, default=_jsonable)
         if any(m["method"] == "ffjax" for m in res["methods"]):
-            write_markdown(res)
+            write_markdown(res, args.tag)
 
     def reuse(tag):  # --reuse: keep a competitor's result from an earlier run on the same pairs
         f = os.path.join(tmp, f"{tag}.json")
@@ -242,7 +247,6 @@ def main():
     res["methods"].append(reuse("casadi") or run_worker(["--method", "casadi", "--pairs", pf, "--n", str(k),
                                                           "--intervals", str(args.intervals)], "casadi", tmp))
     save()
-    robust_sizes = [max(args.sizes)] if args.robust_sizes is None else args.robust_sizes
     for b, robust in [(b, False) for b in args.sizes] + [(b, True) for b in robust_sizes]:
         res["methods"].append(run_worker(["--method", "ffjax", "--pairs", pf, "--batch", str(b), "--steps", str(args.steps),
                                           "--repeats", str(args.repeats if b < 1000 else (0 if robust else 1))]
@@ -251,7 +255,10 @@ def main():
         save()
 
 
-def write_markdown(res):
+def write_markdown(res, tag: str = "cpu"):
+    """The table of ``res`` to ``benchmarks/results/compare.md`` (``compare_<tag>.md`` for
+    another ``--tag`` than cpu), with the hand-written ``compare_notes.md`` (``compare_notes_<tag>.md``)
+    after it."""
     ms = res["methods"]
     ff = [m for m in ms if m["method"] == "ffjax"]
     big = max(ff, key=lambda m: (m["batch"], m.get("robust", False)))  # the default solver where it ran
@@ -300,11 +307,12 @@ def write_markdown(res):
         lines.append(f"| {m['batch']} | {solver} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s.get('continuation', 0.0):.3g} | "
                      f"{s.get('collocation', 0.0):.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
                      f"{'' if events is None else format(events, '.3g')} | {m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
-    notes = os.path.join(RESULTS, "compare_notes.md")  # hand-written reading of the numbers
+    # The hand-written reading of the numbers.
+    notes = os.path.join(RESULTS, "compare_notes.md" if tag == "cpu" else f"compare_notes_{tag}.md")
     if os.path.exists(notes):
         with open(notes) as fh:
             lines += ["", fh.read().rstrip("\n")]
-    with open(os.path.join(RESULTS, "compare.md"), "w") as fh:
+    with open(os.path.join(RESULTS, "compare.md" if tag == "cpu" else f"compare_{tag}.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")
     print("\n".join(lines))
 

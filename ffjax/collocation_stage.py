@@ -126,6 +126,15 @@ class CollocationStage:
     # 200 intervals 0.38, converged; pair 14: 0.075 on 100, converged in 3 iterations).
     # At most one refinement either way; ``start_tol = inf``: the mesh error alone decides.
     start_tol: float = 1.0
+    # Where multiple shooting would still start above ``give_up_start`` (max |r|, or at a
+    # non-finite residual) after the refinement, the lane ends there unconverged
+    # (``stagnated``, residual the start's) instead of running its root finders and the
+    # retry (inf: never).  planar2 (``default_stage``): 100.  On the compare table's 57
+    # stage lanes (2026-12-23, ``benchmarks/stage_lanes_bench.py``) the 55 that converge
+    # started at max |r| 2e-5 to 1.04; the two that do not at 981 and NaN (1,600 RK4 steps
+    # from a 50-interval point of mesh error 0.12 and 0.11) and took 644 s and 252 s of the
+    # stage's 1,394 s, to end at 1.02 and 55 after the retry on 8 segments.
+    give_up_start: float = float("inf")
     # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
     # most ``max_step_doublings`` times, until the estimated replay miss
     # (:func:`ffjax.mesh_refinement.rk4_misses`) is within ``miss_fraction`` of ``check_tol``,
@@ -173,6 +182,8 @@ class CollocationStage:
             raise ValueError(f"CollocationStage.mesh_tol must be >= 0, got {self.mesh_tol!r}")
         if not self.start_tol > 0.0:
             raise ValueError(f"CollocationStage.start_tol must be > 0, got {self.start_tol!r}")
+        if not self.give_up_start > 0.0:
+            raise ValueError(f"CollocationStage.give_up_start must be > 0, got {self.give_up_start!r}")
         if not 0.0 < self.miss_fraction <= 1.0:
             raise ValueError(f"CollocationStage.miss_fraction must be in (0, 1], got {self.miss_fraction!r}")
 
@@ -188,15 +199,18 @@ class CollocationStage:
 # mesh continuation (``coarse_factor = 1``): the default 4 does not divide 25, which skipped
 # it with a warning on every such lane.
 PLANAR_INTERVALS, PLANAR_SEGMENTS, PLANAR_RETRY_SEGMENTS = 25, 1, 8
+PLANAR_GIVE_UP_START = 100.0  # ``CollocationStage.give_up_start``
 
 
 def default_stage(system) -> CollocationStage:
     """The stage's options where the solve gives none (``SingleShooting.collocation_stage =
     None``): ``CollocationStage()`` (tuned on lemur4) for a spatial system, a 25-interval
-    SQP and one shooting segment (a retry on 8, no mesh continuation) for a planar one."""
+    SQP and one shooting segment (a retry on 8, no mesh continuation, a lane ended where
+    multiple shooting would start above max |r| 100) for a planar one."""
     if system.planar:
         return CollocationStage(collocation=co.Collocation(intervals=PLANAR_INTERVALS), segments=PLANAR_SEGMENTS,
-                                retry_segments=PLANAR_RETRY_SEGMENTS, coarse_factor=1)
+                                retry_segments=PLANAR_RETRY_SEGMENTS, coarse_factor=1,
+                                give_up_start=PLANAR_GIVE_UP_START)
     return CollocationStage()
 
 
@@ -396,6 +410,12 @@ def _start_of_shooting(static, fine, x0, goal, res, z0, fractions, d) -> tuple[i
     return steps, miss, start
 
 
+def _gives_up(stage: CollocationStage, start: float) -> bool:
+    """Whether a multiple-shooting start of max |r| ``start`` ends the lane
+    (``give_up_start``; a non-finite start too, unless the bound is inf)."""
+    return bool(np.isfinite(stage.give_up_start) and not start <= stage.give_up_start)
+
+
 def _first_within(misses: np.ndarray, tol: float) -> int:
     """The index of the first miss within ``tol``, else the last (the most steps allowed)."""
     within = misses <= tol
@@ -459,7 +479,8 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
     Levenberg-Marquardt) and the collocation's own result, cost, relative curvature, saddle
     restarts, whether the point came by way of the coarse mesh (``coarse_mesh``), mesh
     error (of the first mesh), intervals (of the mesh multiple shooting started from) and
-    the start's max |r| (``start_residual``; NaN where the SQP reached no KKT point)."""
+    the start's max |r| (``start_residual``; NaN where the SQP reached no KKT point);
+    ``gave_up`` where that start ended the lane (``give_up_start``)."""
     stage = static.config.collocation_stage
     d = jnp.asarray(duration, jnp.float64)
     theta_goal = jnp.asarray(inverse_kinematics(static.system.value, np.asarray(goal), "goal point"))
@@ -510,6 +531,12 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
         log.warning("collocation: still a saddle (curvature %.3g) after %d restarts: the extremal that follows is "
                     "no local minimum", float(res.curvature), escapes)
     t_nodes = ms.node_times(p, stage.segments, fractions)
+    if near and _gives_up(stage, start_residual):
+        log.warning("collocation: multiple shooting would start at max |r| %.2g > give_up_start %.2g at %d RK4 steps: "
+                    "the lane ends unconverged", start_residual, stage.give_up_start, steps)
+        return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, z0, stage.segments)), y_nodes=None, t_nodes=None,
+                    steps=steps, residual=start_residual, result=shooting.RESULTS.stagnated, iterations=iterations,
+                    gave_up=True)
     root = None
     if near:
         log.info("multiple shooting: %d RK4 steps (estimated replay miss %.2g), from %d intervals (first mesh error "

@@ -31,7 +31,7 @@ STEPS, INTERVALS, SEGMENTS = 100, 20, 10
 CONFIG = fs.SingleShooting(steps=STEPS, reference_steps=50, robust=False, collocation="fallback",
                            collocation_stage=cs.CollocationStage(collocation=co.Collocation(intervals=INTERVALS),
                                                                  segments=SEGMENTS, second_guess=True,
-                                                                 retry_segments=2 * SEGMENTS))
+                                                                 retry_segments=2 * SEGMENTS, give_up_start=100.0))
 STATIC = fs._Static(Constant(SYSTEM), 4.0, torque_norm, None, CONFIG)
 # Random pairs of the 30-pair study (seed 0) whose straight line is dynamically singular:
 # the first has a regular sub-line for the guess, the second none (joint interpolation).
@@ -519,6 +519,41 @@ def test_unconverged_shooting_is_retried_on_more_segments(solved, monkeypatch):
     assert np.max(np.abs(out["z"] - z_star)) <= 1e-7 * np.max(np.abs(z_star))
 
 
+def test_a_start_far_from_a_root_ends_the_lane(solved, monkeypatch):
+    """Where multiple shooting would start above ``give_up_start`` (here forced: the start's
+    max |r| reported as 1e3), the lane ends unconverged there (``stagnated``, the start's
+    residual, the SQP point's unknowns) without running multiple shooting."""
+    p, sol, _, _ = solved
+    start, shot = cs._start_of_shooting, []
+
+    def far(*args):
+        steps, miss, _ = start(*args)
+        return steps, miss, 1e3
+
+    monkeypatch.setattr(cs, "_start_of_shooting", far)
+    monkeypatch.setattr(cs, "_shoot_until_replayed", lambda *args: shot.append(args))
+    assert CONFIG.collocation_stage.give_up_start < 1e3
+    out = cs.solve_by_collocation(STATIC, np.asarray(p.x0), START, GOAL, 4.0)
+    assert out["gave_up"] and not shot
+    assert int(out["result"]) == shooting.RESULTS.stagnated and out["residual"] == out["start_residual"] == 1e3
+    assert out["collocation_result"] == "successful" and out["y_nodes"] is None
+    z_star = np.asarray(sol.unknowns)  # the SQP point's costates: near the extremal's
+    assert np.all(np.isfinite(out["z"])) and np.max(np.abs(out["z"] - z_star)) <= 1e-2 * np.max(np.abs(z_star))
+
+
+def test_give_up_bound():
+    """A start above ``give_up_start`` or non-finite ends the lane; with the bound inf (the
+    class default, lemur4's) none does; planar's stage has the bound (the compare table's
+    converged stage lanes started at up to 1.04, the two that failed at 981 and NaN)."""
+    bounded = cs.default_stage(SYSTEM)
+    assert bounded.give_up_start == cs.PLANAR_GIVE_UP_START == 100.0
+    assert not cs._gives_up(bounded, 1.04) and not cs._gives_up(bounded, 100.0)
+    assert cs._gives_up(bounded, 981.0) and cs._gives_up(bounded, float("nan")) and cs._gives_up(bounded, float("inf"))
+    unbounded = cs.CollocationStage()
+    assert unbounded.give_up_start == float("inf")
+    assert not any(cs._gives_up(unbounded, r) for r in (1e300, float("inf"), float("nan")))
+
+
 def test_retry_segments_divide_the_steps():
     """The retry's segments: the most within ``(segments, retry_segments]`` that divide the
     steps, none (0) where no such number does."""
@@ -534,6 +569,7 @@ def test_retry_segments_divide_the_steps():
 @pytest.mark.parametrize("field, value", [("refine", 0), ("refine", 2.0), ("max_step_doublings", -1),
                                           ("mesh_tol", -1e-3), ("mesh_tol", float("nan")), ("miss_fraction", 0.0),
                                           ("miss_fraction", 1.5), ("start_tol", 0.0), ("start_tol", float("nan")),
+                                          ("give_up_start", 0.0), ("give_up_start", float("nan")),
                                           ("second_guess", 1), ("coarse_factor", 0), ("coarse_factor", 4.0),
                                           ("retry_segments", -1), ("retry_segments", 80.0),
                                           ("retry_segments", cs.CollocationStage().segments)])
