@@ -16,7 +16,10 @@ Per lane: result, residual, the start's max |r| and RK4 steps, intervals, segmen
 SQP iterations, cost of the extremal, wall time, and the seconds until multiple shooting
 started (from the stage's log record); per variant the total and jax's compile events
 inside it.  The first lane of a variant pays the compilations its options share with the
-others.  Results: benchmarks/results/stage_lanes_bench_<platform>.json.
+others.  Results: benchmarks/results/stage_lanes_bench_<platform>.json
+(``stage_lanes_bench_<tag>_<platform>.json`` with ``--tag``).  2026-12-23: the compare
+table's lanes (default pairs) and the study's (``--pairs-from '' --n 1000 --seed 0
+--variants bounded --tag study``).
 """
 
 from __future__ import annotations
@@ -128,6 +131,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lanes", type=int, nargs="+", default=None, help="the stage's lanes (default: found)")
     ap.add_argument("--variants", nargs="+", choices=("unbounded", "bounded"), default=["unbounded", "bounded"])
+    ap.add_argument("--tag", default="", help="results file stage_lanes_bench_<tag>_<platform>.json")
     ap.add_argument("--give-up", type=float, default=cs.default_stage(planar2()).give_up_start,
                     help="give_up_start of the bounded variant")
     args = ap.parse_args()
@@ -154,7 +158,7 @@ def main() -> None:
     for run in runs:
         print(f"{run['variant']} (give_up_start {run['give_up_start']}): {run['converged']} of {len(run['pairs'])} "
               f"converged, {run['seconds']} s ({run['compile_seconds']} s compile events)")
-    path = results_file.write("stage_lanes_bench", dict(
+    path = results_file.write("stage_lanes_bench" + (f"_{args.tag}" if args.tag else ""), dict(
         command="benchmarks/stage_lanes_bench.py " + " ".join(sys.argv[1:]), pairs_from=args.pairs_from,
         n=len(pairs), seed=None if args.pairs_from else args.seed, found=found, runs=runs))
     print("wrote", path)
