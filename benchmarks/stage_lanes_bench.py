@@ -46,12 +46,12 @@ from jax._src import monitoring  # noqa: E402
 
 from ffjax import collocation_stage as cs  # noqa: E402
 from ffjax import shooting  # noqa: E402
-from ffjax import solution as fs  # noqa: E402
 from ffjax.study import random_pairs  # noqa: E402
 from ffjax.system import planar2  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_file  # noqa: E402
+from stage_retry_bench import solve_lane, stage_lanes, stage_static  # noqa: E402
 
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                   "/jax/core/compile/backend_compile_duration")
@@ -81,27 +81,13 @@ class _ShootingStart(logging.Handler):
 
 def run_variant(name: str, stage: cs.CollocationStage, pairs: np.ndarray, indices: list[int],
                 handler: _ShootingStart) -> dict:
-    system = planar2()
-    config = fs.SingleShooting(collocation_stage=stage)
-    static = fs._Static(fs.Constant(system), 4.0, fs.ocp.torque_norm, None, config)
-    x0 = fs.validate_pairs(system, pairs[:, :2], pairs[:, 2:], 4.0)
+    static, x0 = stage_static(stage, pairs)
     rows, compile0, t_all = [], COMPILE_SECONDS[0], time.perf_counter()
     for i in indices:
-
-        def replay_miss(y_nodes, t_nodes, shoot, i=i):  # the record's own check, as the solve runs it
-            lane = fs._lane_record(shoot, x0[i], pairs[i, 2:], y_nodes, t_nodes)
-            return max(float(lane[3]), float(lane[4]))
-
         handler.lane_start, handler.shooting_start = time.perf_counter(), None
         c0 = COMPILE_SECONDS[0]
-        r = cs.solve_by_collocation(static, x0[i], pairs[i, :2], pairs[i, 2:], 4.0, replay_miss)
+        r, cost = solve_lane(static, x0, pairs, i)
         seconds = time.perf_counter() - handler.lane_start
-        converged = r["result"] == shooting.RESULTS.successful
-        cost = np.nan
-        if converged:
-            record = fs._lane_record(fs.with_mesh(static, steps=r["steps"]), x0[i], pairs[i, 2:], r["y_nodes"],
-                                     r["t_nodes"])
-            cost = float(record[1])  # the spec's cost, u^T u / 2 integrated
         to_shooting = None if handler.shooting_start is None else round(handler.shooting_start - handler.lane_start, 2)
         rows.append(dict(pair=int(i), result=shooting.RESULTS.names[int(r["result"])], residual=float(r["residual"]),
                          start_residual=float(r["start_residual"]), steps=int(r["steps"]),
@@ -114,13 +100,6 @@ def run_variant(name: str, stage: cs.CollocationStage, pairs: np.ndarray, indice
     return dict(variant=name, give_up_start=stage.give_up_start, pairs=rows,
                 seconds=round(time.perf_counter() - t_all, 1), compile_seconds=round(COMPILE_SECONDS[0] - compile0, 1),
                 converged=sum(row["result"] == "successful" for row in rows))
-
-
-def stage_lanes(pairs: np.ndarray) -> tuple[list[int], float]:
-    """The pairs single shooting and the continuation leave unconverged, and the seconds."""
-    t0 = time.perf_counter()
-    sol = fs.solve(planar2(), pairs[:, :2], pairs[:, 2:], 4.0, solver=fs.SingleShooting(collocation="never"))
-    return [int(i) for i in np.flatnonzero(~np.asarray(sol.converged))], time.perf_counter() - t0
 
 
 def main() -> None:

@@ -60,27 +60,37 @@ def _on_event(event: str, seconds: float, **_) -> None:
         COMPILE_SECONDS[0] += seconds
 
 
-def run_variant(name: str, pairs: np.ndarray, indices: list[int]) -> dict:
+def stage_static(stage: cs.CollocationStage, pairs: np.ndarray):
+    """The solve's static options with the stage ``stage`` (planar2, T = 4 s) and the
+    initial states of ``pairs``."""
     system = planar2()
-    config = fs.SingleShooting(collocation_stage=VARIANTS[name])
-    static = fs._Static(fs.Constant(system), 4.0, fs.ocp.torque_norm, None, config)
-    x0 = fs.validate_pairs(system, pairs[:, :2], pairs[:, 2:], 4.0)
+    config = fs.SingleShooting(collocation_stage=stage)
+    return fs._Static(fs.Constant(system), 4.0, fs.ocp.torque_norm, None, config), \
+        fs.validate_pairs(system, pairs[:, :2], pairs[:, 2:], 4.0)
+
+
+def solve_lane(static, x0: np.ndarray, pairs: np.ndarray, i: int) -> tuple[dict, float]:
+    """The stage on pair ``i`` with the record's open-loop replay check, as the solve runs
+    it: its output and the spec's cost of its extremal (NaN where unconverged)."""
+
+    def replay_miss(y_nodes, t_nodes, shoot):
+        lane = fs._lane_record(shoot, x0[i], pairs[i, 2:], y_nodes, t_nodes)
+        return max(float(lane[3]), float(lane[4]))
+
+    r = cs.solve_by_collocation(static, x0[i], pairs[i, :2], pairs[i, 2:], 4.0, replay_miss)
+    if r["result"] != shooting.RESULTS.successful:
+        return r, np.nan
+    record = fs._lane_record(fs.with_mesh(static, steps=r["steps"]), x0[i], pairs[i, 2:], r["y_nodes"], r["t_nodes"])
+    return r, float(record[1])  # u^T u / 2 integrated
+
+
+def run_variant(name: str, pairs: np.ndarray, indices: list[int]) -> dict:
+    static, x0 = stage_static(VARIANTS[name], pairs)
     rows, compile0, t_all = [], COMPILE_SECONDS[0], time.perf_counter()
     for i in indices:
-
-        def replay_miss(y_nodes, t_nodes, shoot, i=i):  # the record's own check, as the solve runs it
-            lane = fs._lane_record(shoot, x0[i], pairs[i, 2:], y_nodes, t_nodes)
-            return max(float(lane[3]), float(lane[4]))
-
         t0 = time.perf_counter()
-        r = cs.solve_by_collocation(static, x0[i], pairs[i, :2], pairs[i, 2:], 4.0, replay_miss)
+        r, cost = solve_lane(static, x0, pairs, i)
         seconds = time.perf_counter() - t0
-        converged = r["result"] == shooting.RESULTS.successful
-        cost = np.nan
-        if converged:
-            record = fs._lane_record(fs.with_mesh(static, steps=r["steps"]), x0[i], pairs[i, 2:], r["y_nodes"],
-                                     r["t_nodes"])
-            cost = float(record[1])  # the spec's cost, u^T u / 2 integrated
         rows.append(dict(pair=int(i), result=shooting.RESULTS.names[int(r["result"])], residual=float(r["residual"]),
                          shooting=bool(np.isfinite(r["start_residual"])), collocation=r["collocation_result"],
                          iterations=int(r["iterations"]), segments=int(r.get("segments", cs.PLANAR_SEGMENTS)),
