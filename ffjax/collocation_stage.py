@@ -133,7 +133,9 @@ class CollocationStage:
     # stage lanes (2026-12-23, ``benchmarks/stage_lanes_bench.py``) the 55 that converge
     # started at max |r| 2e-5 to 1.04; the two that do not at 981 and NaN (1,600 RK4 steps
     # from a 50-interval point of mesh error 0.12 and 0.11) and took 644 s and 252 s of the
-    # stage's 1,394 s, to end at 1.02 and 55 after the retry on 8 segments.
+    # stage's 1,394 s, to end at 1.02 and 55 after the retry on 8 segments; on the 193 of
+    # the 1,000-pair study (seed 0) the same 171 converge with the bound as without it, the
+    # three it ends (starts NaN) were unconverged before.
     give_up_start: float = float("inf")
     # RK4 steps of multiple shooting (and of the record): the solve's ``steps`` doubled, at
     # most ``max_step_doublings`` times, until the estimated replay miss
@@ -532,8 +534,8 @@ def solve_by_collocation(static, x0: np.ndarray, start: np.ndarray, goal: np.nda
                     "no local minimum", float(res.curvature), escapes)
     t_nodes = ms.node_times(p, stage.segments, fractions)
     if near and _gives_up(stage, start_residual):
-        log.warning("collocation: multiple shooting would start at max |r| %.2g > give_up_start %.2g at %d RK4 steps: "
-                    "the lane ends unconverged", start_residual, stage.give_up_start, steps)
+        log.warning("collocation: multiple shooting would start at max |r| %.2g, not within give_up_start %.2g, at %d RK4 "
+                    "steps: the lane ends unconverged", start_residual, stage.give_up_start, steps)
         return dict(out, z=np.asarray(ms.single_shooting_unknowns(p, z0, stage.segments)), y_nodes=None, t_nodes=None,
                     steps=steps, residual=start_residual, result=shooting.RESULTS.stagnated, iterations=iterations,
                     gave_up=True)
