@@ -42,7 +42,6 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
-from jax._src import monitoring  # noqa: E402
 
 from ffjax import collocation_stage as cs  # noqa: E402
 from ffjax import shooting  # noqa: E402
@@ -51,10 +50,9 @@ from ffjax.system import planar2  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_file  # noqa: E402
+from ffjax_staged import COMPILE_EVENTS  # noqa: E402  (tracing, lowering, backend compilation)
 from stage_retry_bench import solve_lane, stage_lanes, stage_static  # noqa: E402
 
-COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                  "/jax/core/compile/backend_compile_duration")
 COMPILE_SECONDS = [0.0]
 
 
@@ -114,7 +112,7 @@ def main() -> None:
     ap.add_argument("--give-up", type=float, default=cs.default_stage(planar2()).give_up_start,
                     help="give_up_start of the bounded variant")
     args = ap.parse_args()
-    monitoring.register_event_duration_secs_listener(_on_event)
+    jax.monitoring.register_event_duration_secs_listener(_on_event)
     handler = _ShootingStart()
     stage_log = logging.getLogger("ffjax.collocation_stage")
     stage_log.addHandler(handler)
