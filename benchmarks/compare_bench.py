@@ -78,7 +78,7 @@ def work_ffjax(pairs, batch, steps, repeats, robust=False):
                 per_pair_s=min(run_s) / batch, pairs_per_s=batch / min(run_s),
                 converged=int(out["converged"].sum()), max_shoot_iterations=int(out["shoot_iterations"].max()),
                 median_shoot_iterations=float(np.median(out["shoot_iterations"])),
-                n_continuation=out["n_continuation"],
+                n_continuation=out["n_continuation"], n_neighbour=out["n_neighbour"],
                 cost_optimal=out["cost_optimal"].tolist(), cost_straight=out["cost_straight"].tolist())
 
 
@@ -297,15 +297,15 @@ def write_markdown(res, tag: str = "cpu"):
         lines.append(f"| {name} | {n} | {m['converged']} | {setup:.1f} | {m['per_pair_s']:.4g}{spread} | {m['pairs_per_s']:.3g} | "
                      f"{best / m['pairs_per_s']:.3g} | {diff} | {m['peak_rss_gib']:.2f} |")
     lines += ["", "ffjax stage split (last timed run, s; the first call, compilation included, where no run was repeated):", "",
-              "| batch | solver | host (IK, checks) | prepare (straight line + guess) | shoot | continuation | collocation stage | finalize | total | compile events of the first call | max / median LM iterations (fast path) |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+              "| batch | solver | host (IK, checks) | prepare (straight line + guess) | shoot | continuation | neighbour rounds | collocation stage | finalize | total | compile events of the first call | max / median LM iterations (fast path) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m in ff:
         s = m["stages_run"]
-        solver = (f"default ({m.get('n_continuation', 0)} lanes past the fast path, {m.get('n_collocation', 0)} solved by the stage)"
-                  if m.get("robust") else "fast path")
+        solver = (f"default ({m.get('n_continuation', 0)} lanes past the fast path, {m.get('n_neighbour', 0)} solved from "
+                  f"neighbours, {m.get('n_collocation', 0)} by the stage)" if m.get("robust") else "fast path")
         events = m.get("compile_events_s")
         lines.append(f"| {m['batch']} | {solver} | {s['host']:.3g} | {s['prepare']:.3g} | {s['shoot']:.3g} | {s.get('continuation', 0.0):.3g} | "
-                     f"{s.get('collocation', 0.0):.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
+                     f"{s.get('neighbours', 0.0):.3g} | {s.get('collocation', 0.0):.3g} | {s['finalize']:.3g} | {s['total']:.3g} | "
                      f"{'' if events is None else format(events, '.3g')} | {m['max_shoot_iterations']} / {m['median_shoot_iterations']:g} |")
     # The hand-written reading of the numbers.
     notes = os.path.join(RESULTS, "compare_notes.md" if tag == "cpu" else f"compare_notes_{tag}.md")

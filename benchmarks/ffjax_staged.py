@@ -2,7 +2,8 @@
 
 Calls the public ``ffjax.solve`` and, for the duration of the call, wraps the jitted
 stages of ``ffjax.solution`` (``_prepare``: straight line + guess, ``_shoot``: single
-shooting, ``_continuation``: the robust mode's lanes, ``_collocate_failed``: the collocation
+shooting, ``_continuation``: the robust mode's lanes, ``_from_neighbours``: the lanes the
+continuation misses, from their nearest solved pairs, ``_collocate_failed``: the collocation
 stage for the lanes those miss, ``_finalize``: trajectory, cost, open-loop check) so that
 each blocks on its result and adds its wall time to its stage (stages called inside
 another count as the outer one).  Host work (IK of the starts, validation, the converged
@@ -24,13 +25,13 @@ import numpy as np
 import ffjax
 from ffjax import solution as fs
 
-STAGES = ("_prepare", "_shoot", "_continuation", "_collocate_failed", "_finalize")
+STAGES = ("_prepare", "_shoot", "_continuation", "_from_neighbours", "_collocate_failed", "_finalize")
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                   "/jax/core/compile/backend_compile_duration")
 
 
 def _stage_key(name: str) -> str:
-    return {"_collocate_failed": "collocation"}.get(name, name.strip("_"))
+    return {"_collocate_failed": "collocation", "_from_neighbours": "neighbours"}.get(name, name.strip("_"))
 
 
 @contextlib.contextmanager
@@ -89,5 +90,6 @@ def timed_solve(system, starts: np.ndarray, goals: np.ndarray, duration: float, 
                iterations=np.asarray(sol.iterations), shoot_iterations=first.get("iterations", np.zeros(1, int)),
                residual=np.asarray(sol.residual), cost_straight=np.asarray(sol.cost_straight),
                cost_optimal=np.where(np.asarray(sol.converged), np.asarray(sol.cost_optimal), np.nan),
-               n_continuation=int(np.sum(path != 0)) if config.robust else 0, n_collocation=int(np.sum(path == 5)))
+               n_continuation=int(np.sum(path != 0)) if config.robust else 0, n_neighbour=int(np.sum(path == 6)),
+               n_collocation=int(np.sum(path == 5)))
     return out, tm

@@ -214,7 +214,8 @@ def cmd_study(args) -> int:
     args.steps = args.steps or fs.default_steps(preset(args.system))
     summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
                         out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps,
-                        robust=not args.no_robust, fallback=not args.no_fallback, part=part)
+                        robust=not args.no_robust, fallback=not args.no_fallback, neighbours=not args.no_neighbours,
+                        part=part)
     print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
@@ -295,7 +296,11 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-robust", action="store_true",
-                   help="single shooting only: no continuation or collocation retry of failed pairs")
+                   help="single shooting only: no continuation, neighbour or collocation retry of failed pairs")
+    p.add_argument("--no-neighbours", action="store_true",
+                   help="no guesses from the chunk's solved pairs for the pairs that single shooting and the "
+                        "continuation miss: every pair's result independent of its chunk (more pairs left to the "
+                        "collocation stage, or unconverged)")
     p.add_argument("--no-fallback", action="store_true",
                    help="no collocation stage for the pairs that single shooting and the continuation miss (planar "
                         "systems: faster large studies, fewer converged pairs)")

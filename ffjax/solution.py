@@ -18,8 +18,10 @@ in the goal: first to a nearer goal on the same line (half way, then a quarter, 
 straight line is regular), then towards the real goal in ``continuation_steps`` stages, each
 warm-started from the previous solution, with the more cautious Nielsen damping
 (``robust_root``).  A lane that fails a stage leaves the continuation (it is not shot
-again), and the lanes still in it are shot in calls of ``continuation_group`` lanes.  The
-path that converged is recorded.
+again), and the lanes still in it are shot in calls of ``continuation_group`` lanes.  A
+lane the continuation misses too starts from the unknowns of the nearest solved pair of its
+batch (``neighbour_rounds``; its result may then depend on its batch).  The path that
+converged is recorded.
 
 Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
 collocation from the straight line, its multipliers as costates, then multiple shooting on
@@ -61,7 +63,7 @@ from ffjax.system import System
 Array = jax.Array
 
 PATHS = {0: "single_shooting", 1: "continuation", 2: "homotopy", 3: "multi_start", 4: "from_torque_optimum",
-         5: "collocation", -1: "none"}
+         5: "collocation", 6: "neighbour", -1: "none"}
 TORQUE_LIMIT = 15.0  # N m, the LEMUR joints' maximum (Table 2); reported, not imposed
 
 
@@ -82,7 +84,23 @@ class SingleShooting:
     reference_steps: int = 100  # RK4 steps per phase of the straight line
     check_refine: int = 2  # open-loop replay at steps * check_refine
     check_tol: float = 1e-6  # m and m/s
-    robust: bool = True  # continuation for singular or failed lanes
+    robust: bool = True  # the continuation and neighbours' guesses for singular or failed lanes
+    # After the continuation: rounds in which every lane still unsolved (a singular straight
+    # line, or missed by the fast path and the continuation) starts the robust root finder
+    # from the unknowns of the nearest solved lane of the same call (start and goal, in
+    # metres; the same time of motion), a lane again only where its nearest solved lane is
+    # new.  The call is the batch of ``ffjax.solve``, a chunk of ``ffjax study``: such a
+    # lane's result may depend on the other pairs of its batch (0: no rounds, every lane on
+    # its own).  After the continuation, not before it: a neighbour's extremal is often
+    # another than the continuation's (20,000 planar2 study pairs on one H200, 2026-12-23:
+    # of the 2,744 the continuation converged, 365 ended elsewhere from a neighbour, 304 of
+    # them costlier, median +134 %); after it, on one H100 (the same pairs): 1,778 more
+    # converged, every other pair as without the rounds, 8 % more time.  On the 57 lanes of
+    # the compare table's 1,000 regular pairs that the continuation leaves (2-core CPU,
+    # ``benchmarks/neighbour_bench.py``): 26 converged in chunks of 32, 30 in one call of
+    # 1,000, in 80-85 s; against the collocation stage's extremal (which solved 55 of the
+    # 57) 22 / 26 the same, 3 lower (by 53-94 %), none higher, one the stage missed.
+    neighbour_rounds: int = 2
     continuation_steps: int = 3
     # Lanes per call of the continuation (only the lanes still in it are shot at each
     # stage).  None: the whole batch in one call; k: calls of k lanes; "auto": the whole
@@ -112,6 +130,9 @@ class SingleShooting:
     collocation_stage: CollocationStage | None = None
 
     def __post_init__(self):
+        rounds = self.neighbour_rounds
+        if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
+            raise ValueError(f"SingleShooting.neighbour_rounds must be an integer >= 0, got {rounds!r}")
         group = self.continuation_group
         if not (group is None or group == "auto" or (isinstance(group, int) and not isinstance(group, bool) and group >= 1)):
             raise ValueError(f"SingleShooting.continuation_group must be an integer >= 1, None or 'auto', got {group!r}")
@@ -515,6 +536,7 @@ def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
     ok = (out["result"] == shooting.RESULTS.successful) & ~out["singular"]
     out["path"] = np.where(ok, 0, -1)
     _continue_failed(static, out, ok, x0, starts, goals, dur)
+    _from_neighbours(static, out, x0, starts, goals, dur)
     if static.config.collocation == "fallback":
         _collocate_failed(static, out, out["path"] >= 0, x0, starts, goals, dur)
     return out
@@ -547,6 +569,69 @@ def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) ->
         if r["result"] == shooting.RESULTS.successful:
             out["z"][i], out["residual"][i], out["result"][i], out["path"][i] = r["z"], r["residual"], r["result"], 5
             nodes[int(i)] = (r["y_nodes"], r["t_nodes"], r["steps"])
+
+
+def nearest_solved(points: np.ndarray, durations: np.ndarray, solved: np.ndarray, lanes: np.ndarray) -> np.ndarray:
+    """For each of ``lanes``, the nearest of the ``solved`` lanes by the Euclidean distance of
+    their ``points`` (B, d) among those of the same ``durations`` (B,); -1 where none.  Ties
+    go to the lowest lane index."""
+    out = np.full(lanes.shape, -1)
+    if solved.size == 0:
+        return out
+    block = max(1, 2**22 // (solved.size * points.shape[1]))  # lanes per block: distance arrays of 32 MiB at most
+    for lo in range(0, lanes.size, block):
+        part = lanes[lo:lo + block]
+        dist = np.linalg.norm(points[part, None, :] - points[None, solved, :], axis=-1)
+        dist = np.where(durations[part, None] == durations[None, solved], dist, np.inf)
+        k = np.argmin(dist, axis=1)
+        out[lo:lo + block] = np.where(np.isfinite(dist[np.arange(part.size), k]), solved[k], -1)
+    return out
+
+
+def _from_neighbours(static: _Static, out: dict, x0, starts, goals, dur) -> None:
+    """The robust mode after the continuation (in place, ``SingleShooting.neighbour_rounds``):
+    the lanes not yet solved (``out["path"] < 0``) from the unknowns of their nearest solved
+    lane, with the continuation's root finder and calls (its compiled program)."""
+    config = static.config
+    if not config.robust or config.neighbour_rounds == 0:
+        return
+    b = x0.shape[0]
+    devices = mesh_size(static.mesh)
+    width = _continuation_width(config, b, devices)
+    points = np.concatenate([np.asarray(starts), np.asarray(goals)], axis=1)
+    durations = np.zeros(b) if dur is None else np.asarray(dur, dtype=np.float64)
+    dl = None if dur is None else durations
+    shoot = _robust_shooter(static)
+    tried = np.full(b, -1)  # the neighbour each lane last started from
+    for _ in range(config.neighbour_rounds):
+        todo = np.flatnonzero(out["path"] < 0)
+        near = nearest_solved(points, durations, np.flatnonzero(out["path"] >= 0), todo)
+        new = (near >= 0) & (near != tried[todo])
+        lanes, near = todo[new], near[new]
+        if lanes.size == 0:
+            return
+        tried[lanes] = near
+        guess = np.full_like(out["z"], np.nan)
+        guess[lanes] = out["z"][near]
+        z, residual, result, it = _in_padded_groups(shoot, width, lanes, x0, goals, guess, dl, nan_padded=2,
+                                                    devices=devices)
+        out["iterations"][lanes] += it
+        good = result == shooting.RESULTS.successful
+        done = lanes[good]
+        out["z"][done], out["residual"][done], out["result"][done], out["path"][done] = z[good], residual[good], result[good], 6
+
+
+def _robust_shooter(static: _Static):
+    """Single shooting with the robust root finder over host arrays ``(x0, goals, z0,
+    durations or None) -> (z, residual, result, iterations)``: one compiled program for the
+    neighbour rounds and the continuation's stages."""
+    robust = dataclasses.replace(static, config=dataclasses.replace(static.config, root=static.config.robust_root))
+
+    def shoot(xx, gg, zz, dd):
+        root = _shoot(jnp.asarray(xx), jnp.asarray(gg), jnp.asarray(zz), robust, None, None if dd is None else jnp.asarray(dd))
+        return root.z, root.residual, root.result, root.iterations
+
+    return shoot
 
 
 def _continue_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) -> None:
@@ -720,12 +805,7 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
                                      None if dd is None else jnp.asarray(dd))
         return sing, z_try
 
-    robust = dataclasses.replace(static, config=dataclasses.replace(config, root=config.robust_root))
-
-    def shoot(xx, gg, zz, dd):
-        root = _shoot(jnp.asarray(xx), jnp.asarray(gg), jnp.asarray(zz), robust, None, None if dd is None else jnp.asarray(dd))
-        return root.z, root.residual, root.result, root.iterations
-
+    shoot = _robust_shooter(static)
     alpha0 = np.full(k, 0.5)
     z = None
     regular = np.zeros(k, bool)

@@ -2,7 +2,10 @@
 
 * Pairs come from ``--n/--seed`` (uniform in the system's box, spec §4) or a CSV file.
 * Pairs are solved in vmapped chunks of a fixed size (the last one padded), so every chunk
-  reuses one compiled program.  A chunk is split over the local devices (several GPUs, or
+  reuses one compiled program.  A chunk is one call of the solver: a pair that single
+  shooting and the continuation miss may start from a solved pair of its chunk (the robust
+  mode's neighbour rounds), so the chunk size is part of the study (``--no-neighbours``:
+  not).  A chunk is split over the local devices (several GPUs, or
   CPU devices: the command line makes one per core), each device solving its own pairs
   (:mod:`ffjax.devices`), padded to a multiple of them.
 * Each finished chunk is appended to ``results.csv`` (a part's file with several
@@ -21,6 +24,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -139,6 +143,7 @@ def summarize(rows: list[dict], system_name: str, wall_s: float, first_chunk_s: 
         # Converged extremals costlier than the straight line: local, not global, minima
         # (kept in the statistics; a multi-start would look for a better one).
         n_worse_than_straight=int(np.sum(red < 0)),
+        n_neighbour_path=sum(r["path"] == "neighbour" for r in rows),
         n_robust_path=sum(r["path"] == "continuation" for r in rows),
         n_collocation_path=sum(r["path"] == "collocation" for r in rows),
         n_solved_this_run=n_solved, wall_s=wall_s,
@@ -187,7 +192,7 @@ def _drop_partial_row(path: str) -> None:
 
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
               chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True,
-              fallback: bool = True, part: tuple[int, int] = (0, 1)) -> dict:
+              fallback: bool = True, neighbours: bool = True, part: tuple[int, int] = (0, 1)) -> dict:
     """The study of spec §5.  ``part = (p, P)``: this process is process ``p`` of ``P``
     (``ffjax study --distributed``): it solves the chunks ``c`` with ``c % P == p`` into
     ``results.part-p-of-P.csv``, and the process that finds every part complete writes
@@ -195,7 +200,9 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     ``robust``: the continuation and the collocation stage for the pairs single shooting
     misses; ``fallback = False`` keeps the continuation alone (``ffjax study --no-fallback``:
     the stage solves its pairs one after another, on planar2 a few seconds each after about
-    5 min of compilation)."""
+    5 min of compilation); ``neighbours = False`` (``--no-neighbours``): no robust-mode
+    guesses from the chunk's solved pairs (``SingleShooting.neighbour_rounds``), so that
+    every pair's result is independent of its chunk."""
     system = preset(system_name)
     if (n is None) == (pairs_file is None):
         raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
@@ -206,8 +213,10 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     # Without the robust mode single shooting alone (a spatial system still starts from its
     # collocation stage): no continuation and no collocation retry of a failed pair.
     config = fs.SingleShooting(steps=steps, robust=robust, collocation="fallback" if robust and fallback else "spatial")
+    if not (robust and neighbours) or fs.collocates_every_pair(system, config):  # the rounds that run (a spatial
+        config = dataclasses.replace(config, neighbour_rounds=0)  # system's pairs all start from the collocation)
     meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None, robust=robust,
-                collocation=config.collocation,
+                collocation=config.collocation, neighbour_rounds=config.neighbour_rounds,
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
                 pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)),
                 pairs_sha256=hashlib.sha256(np.ascontiguousarray(pairs, dtype="<f8").tobytes()).hexdigest())
@@ -232,9 +241,16 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
             raise ValueError(f"{out}: study.json is missing or corrupt ({err}); refusing to resume") from None
         # The pairs are identified by their digests, not by the file's path: a moved folder
         # resumes.  A folder written before ``pairs_sha256`` or ``collocation`` existed is
-        # checked without them (a planar one of those was solved without the fallback stage).
+        # checked without them (a planar one of those was solved without the fallback stage,
+        # one without ``neighbour_rounds`` without the neighbour rounds).
         older = {k for k in ("pairs_sha256", "collocation") if k not in old}
-        skip = ({"chunk"} if part[1] == 1 else set()) | {"pairs_file"} | older
+        if "neighbour_rounds" not in old and config.neighbour_rounds:
+            raise ValueError(f"{out} was solved without the robust mode's neighbour rounds (before they existed); "
+                             f"resume it with --no-neighbours")
+        older |= {"neighbour_rounds"} - set(old)
+        # Another chunk size gives other results where the neighbour rounds take guesses
+        # from a lane's chunk.
+        skip = ({"chunk"} if part[1] == 1 and not config.neighbour_rounds else set()) | {"pairs_file"} | older
         diff = {k: (old.get(k), v) for k, v in meta.items() if old.get(k) != v and k not in skip}
         if old.get("processes", 1) != part[1]:
             diff["processes"] = (old.get("processes", 1), part[1])
@@ -254,13 +270,20 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     first_chunk_s = None
     k = system.n_task
     n_before = len(done_rows)
-    todo = mine[n_before:]
-    for lo in range(0, len(todo), chunk):
-        idx = todo[lo:lo + chunk]  # a chunk (shifted after a run killed inside an append)
+    for lo in range(0, len(mine), chunk):
+        block = mine[lo:lo + chunk]  # a chunk: the same pairs in every run (the file holds a prefix of ``mine``)
+        left = max(0, n_before - lo)
+        if left >= len(block):
+            continue
         tc = time.perf_counter()
-        recs = solve_chunk(system, pairs[idx], duration, config, chunk)
+        # The whole chunk, where a run killed inside its append wrote part of it: a lane
+        # that single shooting and the continuation miss may start from a solved pair of
+        # its chunk (the robust mode's neighbour rounds), so its result is the uninterrupted
+        # run's only with the same companions.  Only the missing rows are appended.
+        recs = solve_chunk(system, pairs[block], duration, config, chunk)[left:]
         if first_chunk_s is None:
             first_chunk_s = time.perf_counter() - tc  # compile + solve
+        idx = block[left:]
         rows = []
         for i, p, r in zip(idx, pairs[idx], recs):
             vals = [i] + list(p[:k]) + list(p[k:]) + [r["reference"], r["converged"], r["cost_straight"],

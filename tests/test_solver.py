@@ -46,7 +46,7 @@ def test_batch_converges_and_beats_straight_line(batch):
     sing = recs[1]
     assert sing["cost_straight"] is None and sing["reduction"] is None
     if sing["converged"]:
-        assert sing["path"] == "continuation" and sing["residual"] <= 1e-9
+        assert sing["path"] in ("neighbour", "continuation") and sing["residual"] <= 1e-9
     else:
         assert sing["cost_optimal"] is None and sing["path"] == "none"
 
@@ -226,3 +226,42 @@ def test_continuation_groups_pad_to_one_width_and_keep_lane_order():
     assert [list(m) for m in padded_nan] == [[False, False], [False, False], [False, True]]
     with pytest.raises(ValueError, match="continuation_group must be an integer >= 1"):
         fs.SingleShooting(continuation_group=0)
+
+
+def test_nearest_solved_lane_by_endpoints_and_time_of_motion():
+    """The neighbour rounds' choice: the nearest solved lane in (start, goal), only among
+    lanes with the same time of motion; ties to the lowest index; -1 where none."""
+    points = np.array([[0.0, 0.0], [1.0, 0.0], [0.4, 0.0], [0.6, 0.0], [0.5, 0.0]])
+    durations = np.array([4.0, 4.0, 4.0, 5.0, 4.0])
+    solved = np.array([0, 1, 3])
+    near = fs.nearest_solved(points, durations, solved, np.array([2, 4]))
+    assert near.tolist() == [0, 0]  # lane 3 is nearer to both but has another time; 4: a tie of 0 and 1
+    assert fs.nearest_solved(points, np.array([4.0, 4.0, 6.0, 5.0, 6.0]), solved, np.array([2, 4])).tolist() == [-1, -1]
+    assert fs.nearest_solved(points, durations, np.array([], int), np.array([2])).tolist() == [-1]
+    with pytest.raises(ValueError, match="neighbour_rounds must be an integer >= 0"):
+        fs.SingleShooting(neighbour_rounds=-1)
+
+
+# A pair that the fast path and the continuation miss (pair 565 of the compare table's, 6 cm
+# in (start, goal) from pair 140, which the fast path solves; 100 RK4 steps here).
+NEAR_MISS = np.array([[0.4253, 0.6198, 0.5701, 0.4925], [0.4266, 0.5756, 0.5499, 0.4564]])
+
+
+def test_a_missed_pair_starts_from_its_solved_neighbour():
+    """The neighbour round solves the lane that single shooting from the straight line and
+    the continuation in the goal both miss, from the unknowns of the solved one; the record
+    is checked as every other (residual, open-loop replay) and beats the straight line.  A
+    batch of 4 as the module's: the same compiled programs."""
+    b = NEAR_MISS[[0, 1, 0, 1]]
+    sol = fs.solve(SYSTEM, b[:, :2], b[:, 2:], 4.0, solver=CONFIG)
+    recs = sol.to_dicts()
+    assert [r["path"] for r in recs] == ["single_shooting", "neighbour"] * 2
+    for r in recs:
+        assert r["converged"] and r["residual"] <= CONFIG.root.tol and r["openloop_position_error"] <= CONFIG.check_tol
+        assert 0.0 < r["reduction"] < 1.0
+    assert recs[1]["iterations"] > 29  # the fast path's and the continuation's trials counted too
+    assert recs[1]["cost_optimal"] == recs[3]["cost_optimal"]
+    static = fs._Static(fs.Constant(SYSTEM), None, ocp.torque_norm, None, CONFIG, mesh=fs.pairs_mesh())
+    x0 = fs.validate_pairs(SYSTEM, b[:, :2], b[:, 2:], 4.0)
+    *_, ok = fs._continuation(static, x0, b[:, :2], b[:, 2:], np.array([1]), np.full(4, 4.0))
+    assert not ok[0]  # without the neighbour round the lane stays unsolved (the default goes on to collocation)

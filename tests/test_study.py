@@ -208,3 +208,49 @@ def test_atomic_file_replaces_whole_or_leaves_the_old_file(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert path.read_text() == "new" and (path.stat().st_mode & 0o777) == 0o666 & ~mask
+
+
+def test_a_chunk_cut_by_a_kill_is_solved_again_whole(tmp_path, monkeypatch):
+    """The robust mode's neighbour rounds make a pair's result depend on its chunk, so a
+    resume after a kill inside an append solves that chunk again with all its pairs (the
+    finished ones too) and appends only the missing rows: the same file as a run without
+    the kill.  (The solve is replaced by one whose records depend on the whole chunk.)
+    Another chunk size is refused with the neighbour rounds on, not without them."""
+    from ffjax import study
+
+    blocks, rounds = [], []
+
+    def solve_chunk(system, pairs, duration, config, chunk):
+        blocks.append(len(pairs))
+        rounds.append(config.neighbour_rounds)
+        together = float(pairs.sum())  # every record knows its companions
+        return [dict(reference="ok", converged=True, cost_straight=1.0, cost_optimal=together + i, reduction=0.5,
+                     residual=1e-12, iterations=3, peak_torque=0.1, path="neighbour") for i in range(len(pairs))]
+
+    monkeypatch.setattr(study, "solve_chunk", solve_chunk)
+    monkeypatch.setattr("ffjax.plot.study_figures", lambda *a, **k: [])
+    run = dict(system_name="planar2", n=5, seed=3, pairs_file=None, duration=4.0, chunk=2, quiet=True)
+    study.run_study(out=str(tmp_path / "full"), **run)
+    expected = (tmp_path / "full" / "results.csv").read_text()
+    assert blocks == [2, 2, 1] and rounds == [2, 2, 2]
+    cut = tmp_path / "cut"
+    shutil.copytree(tmp_path / "full", cut)
+    lines = expected.splitlines(keepends=True)
+    # The header, chunk 0, the first row of chunk 1 and its second cut short.
+    (cut / "results.csv").write_text("".join(lines[:4]) + lines[4][:10])
+    blocks.clear()
+    summary = study.run_study(out=str(cut), resume=True, **run)
+    assert blocks == [2, 1] and summary["n_solved_this_run"] == 2
+    assert (cut / "results.csv").read_text() == expected
+    with pytest.raises(ValueError, match="chunk"):
+        study.run_study(out=str(cut), resume=True, **dict(run, chunk=3))
+    plain = tmp_path / "plain"
+    study.run_study(out=str(plain), neighbours=False, **run)
+    study.run_study(out=str(plain), resume=True, neighbours=False, **dict(run, chunk=3))  # chunks do not matter there
+    assert rounds[-1] == 0
+    # A folder from before the neighbour rounds resumes only without them.
+    meta = json.loads((plain / "study.json").read_text())
+    del meta["neighbour_rounds"]
+    (plain / "study.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="--no-neighbours"):
+        study.run_study(out=str(plain), resume=True, **run)
