@@ -100,7 +100,10 @@ class SingleShooting:
     # ``benchmarks/neighbour_bench.py``): 26 converged in chunks of 32, 30 in one call of
     # 1,000, in 80-85 s; against the collocation stage's extremal (which solved 55 of the
     # 57) 22 / 26 the same, 3 lower (by 53-94 %), none higher, one the stage missed.
-    neighbour_rounds: int = 2
+    # Read on the host alone, so left out of the options' equality and hash, the key of
+    # every compiled stage: another value compiles nothing again (two options that differ
+    # only here compare equal).
+    neighbour_rounds: int = dataclasses.field(default=2, compare=False)
     continuation_steps: int = 3
     # Lanes per call of the continuation (only the lanes still in it are shot at each
     # stage).  None: the whole batch in one call; k: calls of k lanes; "auto": the whole

@@ -2,6 +2,8 @@
 optimality independent of the shooting code.  One batch of 4 planar2 pairs (one with a
 singular straight line) is solved once for the module, with 100 RK4 steps."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,7 +66,8 @@ def test_batch_lanes_independent_of_their_companions(batch):
 def test_another_time_of_motion_compiles_nothing_again(batch):
     """The time of motion is a traced argument of every stage: the batch at another time,
     or with a time per pair, reuses the fixture's programs (before, each new time compiled
-    every stage again, 41-56 s on the 2-core CPU), and a longer time lowers the cost."""
+    every stage again, 41-56 s on the 2-core CPU), and a longer time lowers the cost.  So
+    do options read on the host alone (``neighbour_rounds``)."""
     compiles = []  # programs not found in memory: compiled, or looked up in the persistent cache
 
     def compiled(event, duration, **_):
@@ -80,12 +83,14 @@ def test_another_time_of_motion_compiles_nothing_again(batch):
     try:
         longer = fs.solve(SYSTEM, STARTS, GOALS, 5.0, solver=CONFIG)
         mixed = fs.solve(SYSTEM, STARTS, GOALS, [5.0, 4.0, 4.0, 4.0], solver=CONFIG)
-        jax.block_until_ready((longer, mixed))
+        alone = fs.solve(SYSTEM, STARTS, GOALS, 4.0, solver=dataclasses.replace(CONFIG, neighbour_rounds=0))
+        jax.block_until_ready((longer, mixed, alone))
     finally:
         jax.monitoring.unregister_event_duration_listener(compiled)
         jax.monitoring.unregister_event_listener(looked_up)
     assert compiles == []
     at4, at5, per_pair = batch.to_dicts(), longer.to_dicts(), mixed.to_dicts()
+    assert [r["cost_optimal"] for r in alone.to_dicts()] == [r["cost_optimal"] for r in at4]
     for i in (0, 2, 3):
         assert at5[i]["converged"] and at5[i]["cost_optimal"] < at4[i]["cost_optimal"]
     assert float(mixed.duration[0]) == 5.0 and float(mixed.duration[2]) == 4.0
