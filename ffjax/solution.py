@@ -521,7 +521,8 @@ def _solve_batch(system, x0, starts, goals, durations, config, cost, quad, *, go
 
 
 def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
-    """Rest to rest, no wrench: straight line, guess, fast path, continuation for the rest."""
+    """Rest to rest, no wrench: straight line, guess, fast path, then for the rest the
+    continuation, the neighbour rounds and the collocation stage."""
     config = static.config
     if static.cost is not ocp.torque_norm:
         return _from_torque_optimum(static, x0, starts, goals, dur)
