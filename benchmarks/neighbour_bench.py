@@ -100,11 +100,9 @@ def main():
     config = fs.SingleShooting(steps=args.steps)
     dur = np.full(args.n, 4.0)
 
-    def static_for(b):  # ``ffjax.solve``'s, for a call of b pairs
-        return fs._Static(Constant(system), None, ocp.torque_norm, None, config, mesh=pairs_mesh() if b % 2 == 0 else None)
-
-    static = static_for(args.n)
-    (cs, ps, sing, z0), t_prep, c_prep = timed(lambda: jax.block_until_ready(
+    # ``ffjax.solve``'s (a call whose pairs the devices do not divide runs on one of them).
+    static = fs._Static(Constant(system), None, ocp.torque_norm, None, config, mesh=pairs_mesh())
+    (_, _, sing, z0), t_prep, _ = timed(lambda: jax.block_until_ready(
         fs._prepare(jnp.asarray(x0), jnp.asarray(starts), jnp.asarray(goals), static, jnp.asarray(dur))))
     root, t_fast, c_fast = timed(lambda: jax.block_until_ready(
         fs._shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, jnp.asarray(dur))))
@@ -124,7 +122,7 @@ def main():
         for lo in range(0, args.n, c):
             hi = min(lo + c, args.n)
             part = chunk_out(out, lo, hi)
-            _, t, cc = timed(fs._from_neighbours, static_for(hi - lo), part, x0[lo:hi], starts[lo:hi], goals[lo:hi],
+            _, t, cc = timed(fs._from_neighbours, static, part, x0[lo:hi], starts[lo:hi], goals[lo:hi],
                              dur[lo:hi])
             t_nb, c_nb = t_nb + t, c_nb + cc
             for k, v in part.items():
@@ -134,7 +132,7 @@ def main():
         row = dict(chunk=c, lanes=int(left.sum()), converged=int(lanes.size), neighbour_s=t_nb, neighbour_compile_s=c_nb)
         if lanes.size:
             rec = fs._finalize(jnp.asarray(x0[lanes]), jnp.asarray(goals[lanes]), jnp.asarray(out["z"][lanes]),
-                               static_for(lanes.size), None, jnp.asarray(dur[lanes]))
+                               static, None, jnp.asarray(dur[lanes]))
             cost, pos, vel = (np.asarray(a) for a in (rec[1], rec[3], rec[4]))
             row.update(replay_within_check=int(np.sum((pos <= config.check_tol) & (vel <= config.check_tol))),
                        cost_optimal=dict(zip(lanes.tolist(), cost.tolist())))
