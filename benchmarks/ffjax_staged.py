@@ -1,8 +1,8 @@
 """``ffjax.solve`` with a timer on every stage (for the benchmarks and the profile).
 
 Calls the public ``ffjax.solve`` and, for the duration of the call, wraps the jitted
-stages of ``ffjax.solution`` (``_prepare``: straight line + guess, ``_shoot``: single
-shooting, ``_continuation``: the robust mode's lanes, ``_from_neighbours``: the lanes the
+stages of ``ffjax.solution`` (``_prepare``: straight line + guess, ``_shoot`` or
+``_shoot_in_slots``: single shooting, ``_continuation``: the robust mode's lanes, ``_from_neighbours``: the lanes the
 continuation misses, from their nearest solved pairs, ``_collocate_failed``: the collocation
 stage for the lanes those miss, ``_finalize``: trajectory, cost, open-loop check) so that
 each blocks on its result and adds its wall time to its stage (stages called inside
@@ -25,13 +25,14 @@ import numpy as np
 import ffjax
 from ffjax import solution as fs
 
-STAGES = ("_prepare", "_shoot", "_continuation", "_from_neighbours", "_collocate_failed", "_finalize")
+STAGES = ("_prepare", "_shoot", "_shoot_in_slots", "_continuation", "_from_neighbours", "_collocate_failed", "_finalize")
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                   "/jax/core/compile/backend_compile_duration")
 
 
 def _stage_key(name: str) -> str:
-    return {"_collocate_failed": "collocation", "_from_neighbours": "neighbours"}.get(name, name.strip("_"))
+    return {"_collocate_failed": "collocation", "_from_neighbours": "neighbours", "_shoot_in_slots": "shoot"}.get(
+        name, name.strip("_"))
 
 
 @contextlib.contextmanager
@@ -50,7 +51,7 @@ def _timed_stages(times: dict, first_shoot: dict):
                 depth[0] -= 1
             if outer:
                 times[_stage_key(name)] += time.perf_counter() - t
-                if name == "_shoot" and "iterations" not in first_shoot:
+                if name in ("_shoot", "_shoot_in_slots") and "iterations" not in first_shoot:
                     first_shoot["iterations"] = np.asarray(out.iterations)
             return out
         return timed
@@ -83,7 +84,7 @@ def timed_solve(system, starts: np.ndarray, goals: np.ndarray, duration: float, 
     finally:
         jax.monitoring.unregister_event_duration_listener(on_compile)
     tm["total"] = time.perf_counter() - t0
-    tm["host"] = tm["total"] - sum(tm[_stage_key(name)] for name in STAGES)
+    tm["host"] = tm["total"] - sum(tm[key] for key in {_stage_key(name) for name in STAGES})
     tm["compile"] = compile_s[0]
     path = np.asarray(sol.path)
     out = dict(converged=np.asarray(sol.converged), singular=np.asarray(sol.reference_singular), path=path,

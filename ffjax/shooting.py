@@ -278,9 +278,38 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
     follows only where it is accepted and the loop goes on from it.  ``it`` counts trials
     either way.  With ``solver.stall_trials`` the solve stops ``stagnated`` where a window
     of that many trials has not lowered max |r| by ``solver.stall_factor``."""
+    init, cond, body = _levenberg_marquardt_loop(fun, z0.shape[0], z0.dtype, solver, fun_and_jac)
+    return levenberg_marquardt_result(jax.lax.while_loop(cond, body, init(z0)), solver)
+
+
+def levenberg_marquardt_start(fun, z0: Array, solver: LevenbergMarquardt) -> dict:
+    """The state of :func:`levenberg_marquardt` before its first trial (no evaluation), for
+    :func:`levenberg_marquardt_trials`."""
+    return _levenberg_marquardt_loop(fun, z0.shape[0], z0.dtype, solver, None)[0](z0)
+
+
+def levenberg_marquardt_trials(fun, state: dict, solver: LevenbergMarquardt, stop_at: Array, fun_and_jac=None) -> dict:
+    """:func:`levenberg_marquardt` from ``state`` until it stops or has made ``stop_at``
+    trials in all: the same trials as one uninterrupted solve, in pieces (a solve resumed
+    from the state it returned goes on exactly as if it had not stopped)."""
+    _, cond, body = _levenberg_marquardt_loop(fun, state["z"].shape[0], state["z"].dtype, solver, fun_and_jac)
+    return jax.lax.while_loop(lambda s: cond(s) & (s["it"] < stop_at), body, state)
+
+
+def levenberg_marquardt_finished(state: dict, solver: LevenbergMarquardt) -> Array:
+    """Whether a :func:`levenberg_marquardt_trials` state has stopped for good."""
+    return state["done"] | state["stalled"] | (state["it"] >= solver.max_iterations)
+
+
+def levenberg_marquardt_result(state: dict, solver: LevenbergMarquardt) -> RootResult:
+    # ``it`` counts residual-and-Jacobian evaluations; the first is at the guess.
+    return _finish(state["z"], state["r"], state["it"] - 1, state["stalled"], solver.tol)
+
+
+def _levenberg_marquardt_loop(fun, n: int, dtype, solver: LevenbergMarquardt, fun_and_jac):
+    """``(init, cond, body)`` of the Levenberg-Marquardt while loop: ``init(z0)`` is the
+    state before the first trial."""
     fun_and_jac = (lambda z: value_and_jacobian(fun, z)) if fun_and_jac is None else fun_and_jac
-    n = z0.shape[0]
-    dtype = z0.dtype
     mu_min = jnp.asarray(1e-14, dtype)
 
     def direction(j, r, mu):
@@ -384,15 +413,16 @@ def levenberg_marquardt(fun, z0: Array, solver: LevenbergMarquardt, fun_and_jac=
         return dict(s, z=z, r=r, j=j, step=step, alpha=alpha, mu=mu, fac=fac, predicted=predicted, it=it,
                     stalled=~done & (mu > 1e16), done=done, exact=exact, refresh=refresh, fresh=fresh, updates=updates)
 
-    init = dict(z=z0, r=jnp.full((n,), jnp.inf, dtype), j=jnp.zeros((n, n), dtype), step=jnp.zeros((n,), dtype),
-                alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), fac=jnp.asarray(2.0, dtype),
-                predicted=jnp.zeros((), dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
-                done=jnp.asarray(False), res_check=jnp.asarray(jnp.inf, dtype))
-    if solver.broyden:
-        init.update(exact=jnp.asarray(True), refresh=jnp.asarray(False), fresh=jnp.asarray(True), updates=jnp.asarray(0))
-    s = jax.lax.while_loop(cond, body, init)
-    # ``it`` counts residual-and-Jacobian evaluations; the first is at the guess.
-    return _finish(s["z"], s["r"], s["it"] - 1, s["stalled"], solver.tol)
+    def init(z0):
+        s = dict(z=z0, r=jnp.full((n,), jnp.inf, dtype), j=jnp.zeros((n, n), dtype), step=jnp.zeros((n,), dtype),
+                 alpha=jnp.asarray(1.0, dtype), mu=jnp.asarray(solver.initial_damping, dtype), fac=jnp.asarray(2.0, dtype),
+                 predicted=jnp.zeros((), dtype), it=jnp.asarray(0), stalled=jnp.asarray(False),
+                 done=jnp.asarray(False), res_check=jnp.asarray(jnp.inf, dtype))
+        if solver.broyden:
+            s.update(exact=jnp.asarray(True), refresh=jnp.asarray(False), fresh=jnp.asarray(True), updates=jnp.asarray(0))
+        return s
+
+    return init, cond, body
 
 
 def newton_krylov(fun, z0: Array, solver: NewtonKrylov) -> RootResult:
@@ -423,6 +453,19 @@ def newton_krylov(fun, z0: Array, solver: NewtonKrylov) -> RootResult:
 
     z, r, it, stalled = jax.lax.while_loop(cond, body, (z0, fun(z0), jnp.asarray(0), jnp.asarray(False)))
     return _finish(z, r, it, stalled, solver.tol)
+
+
+def shooting_trials(problem: ocp.Problem, z0: Array, fresh: Array, state: dict, stop_at: Array, steps: int,
+                    solver: LevenbergMarquardt) -> tuple[dict, Array, RootResult]:
+    """:func:`solve_shooting` (Levenberg-Marquardt) in pieces: from ``z0`` where ``fresh``,
+    else on from ``state``, until the solve stops or has made ``stop_at`` trials in all.
+    Returns the state, whether the solve has stopped for good, and its result so far."""
+    fun = lambda z: shooting_residual(problem, z, steps)  # noqa: E731
+    start = levenberg_marquardt_start(fun, z0, solver)
+    state = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), start, state)
+    state = levenberg_marquardt_trials(fun, state, solver, stop_at,
+                                       lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver)))
+    return state, levenberg_marquardt_finished(state, solver), levenberg_marquardt_result(state, solver)
 
 
 def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=LevenbergMarquardt()) -> RootResult:

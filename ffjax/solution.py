@@ -21,7 +21,10 @@ warm-started from the previous solution, with the more cautious Nielsen damping
 again), and the lanes still in it are shot in calls of ``continuation_group`` lanes.  A
 lane the continuation misses too starts from the unknowns of the nearest solved pair of its
 batch (``neighbour_rounds``; its result may then depend on its batch).  The path that
-converged is recorded.
+converged is recorded.  On an accelerator the fast path, the continuation and the
+neighbour rounds run their lanes through refilled slots (``refill``, :mod:`ffjax.slots`):
+a lane that has finished gives its slot to the next, instead of every lane of a call
+running until the slowest stops.
 
 Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
 collocation from the straight line, its multipliers as costates, then multiple shooting on
@@ -58,6 +61,7 @@ from ffjax.ik import initial_state, inverse_kinematics
 from ffjax.integrate import rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
 from ffjax.reference import default_ramp, straight_line
+from ffjax.slots import run_in_slots
 from ffjax.system import System
 
 Array = jax.Array
@@ -108,8 +112,10 @@ class SingleShooting:
     # Lanes per call of the continuation (only the lanes still in it are shot at each
     # stage).  None: the whole batch in one call; k: calls of k lanes; "auto": the whole
     # batch on a CPU (pairs are shot in sequence there, padding lanes cost nothing),
-    # a quarter of it otherwise (every lane of a vmap runs until the slowest stops).
-    continuation_group: int | None | str = "auto"
+    # a quarter of it otherwise (every lane of a vmap runs until the slowest stops); also
+    # the slots of ``refill``.  Read on the host alone (the calls' widths): not in the jit
+    # key, like ``neighbour_rounds``.
+    continuation_group: int | None | str = dataclasses.field(default="auto", compare=False)
     # Pairs shot side by side.  None: the whole batch in one vmap, where every lane runs
     # until the slowest stops (right on a GPU, whose lanes are nearly free).  k: groups of
     # k pairs in sequence (lax.map), so a slow pair holds only its own group.  "auto": 1 on
@@ -119,6 +125,15 @@ class SingleShooting:
     # several CPU devices keep 1: a vmap batches the decompositions, which can hang there
     # (``_over_batch``).
     shoot_group: int | None | str = "auto"
+    # Root finds in refilled slots (``ffjax.slots``): the fast path, the continuation and
+    # the neighbour rounds run their lanes through ``_continuation_width`` vmapped slots, a
+    # finished lane's slot taking the next lane (or the lane's next continuation stage)
+    # after every ``refill_trials`` trials, instead of calls in which every lane runs until
+    # the slowest stops.  The same trials per lane, so the same results (bitwise on a CPU).
+    # "auto": on an accelerator, not on a CPU (whose lanes run one after another already,
+    # each to its own end).  Read on the host alone: left out of the jit key.
+    refill: bool | str = dataclasses.field(default="auto", compare=False)
+    refill_trials: int = dataclasses.field(default=2, compare=False)
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
     # Which pairs go through direct collocation and graded multiple shooting
@@ -136,6 +151,11 @@ class SingleShooting:
         rounds = self.neighbour_rounds
         if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
             raise ValueError(f"SingleShooting.neighbour_rounds must be an integer >= 0, got {rounds!r}")
+        if self.refill not in (True, False, "auto"):
+            raise ValueError(f"SingleShooting.refill must be True, False or 'auto', got {self.refill!r}")
+        trials = self.refill_trials
+        if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+            raise ValueError(f"SingleShooting.refill_trials must be an integer >= 1, got {trials!r}")
         group = self.continuation_group
         if not (group is None or group == "auto" or (isinstance(group, int) and not isinstance(group, bool) and group >= 1)):
             raise ValueError(f"SingleShooting.continuation_group must be an integer >= 1, None or 'auto', got {group!r}")
@@ -534,7 +554,10 @@ def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
                    singular=np.array(singular), cost_straight=cost_s, peak_straight=peak_s, path=np.full(b, -1))
         _collocate_failed(static, out, np.zeros(b, bool), x0, starts, goals, dur)
         return out
-    root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
+    if _refills(static) and isinstance(config.root, shooting.LevenbergMarquardt):
+        root = _shoot_in_slots(static, x0, goals, np.asarray(z0), dur)
+    else:
+        root = _shoot(jnp.asarray(x0), jnp.asarray(goals), z0, static, None, dur)
     out = dict(z=np.array(root.z), residual=np.array(root.residual), result=np.array(root.result),
                iterations=np.array(root.iterations), singular=np.array(singular), cost_straight=cost_s, peak_straight=peak_s)
     ok = (out["result"] == shooting.RESULTS.successful) & ~out["singular"]
@@ -617,19 +640,28 @@ def _from_neighbours(static: _Static, out: dict, x0, starts, goals, dur) -> None
         tried[lanes] = near
         guess = np.full_like(out["z"], np.nan)
         guess[lanes] = out["z"][near]
-        z, residual, result, it = _in_padded_groups(shoot, width, lanes, x0, goals, guess, dl, nan_padded=2,
-                                                    devices=devices)
+        if _refills(static):
+            root = _shoot_in_slots(_robust_static(static), x0, goals, guess, dl, lanes)
+            z, residual, result, it = root.z, root.residual, root.result, root.iterations
+        else:
+            z, residual, result, it = _in_padded_groups(shoot, width, lanes, x0, goals, guess, dl, nan_padded=2,
+                                                        devices=devices)
         out["iterations"][lanes] += it
         good = result == shooting.RESULTS.successful
         done = lanes[good]
         out["z"][done], out["residual"][done], out["result"][done], out["path"][done] = z[good], residual[good], result[good], 6
 
 
+def _robust_static(static: _Static) -> _Static:
+    """``static`` with the robust root finder as its root finder."""
+    return dataclasses.replace(static, config=dataclasses.replace(static.config, root=static.config.robust_root))
+
+
 def _robust_shooter(static: _Static):
     """Single shooting with the robust root finder over host arrays ``(x0, goals, z0,
     durations or None) -> (z, residual, result, iterations)``: one compiled program for the
     neighbour rounds and the continuation's stages."""
-    robust = dataclasses.replace(static, config=dataclasses.replace(static.config, root=static.config.robust_root))
+    robust = _robust_static(static)
 
     def shoot(xx, gg, zz, dd):
         root = _shoot(jnp.asarray(xx), jnp.asarray(gg), jnp.asarray(zz), robust, None, None if dd is None else jnp.asarray(dd))
@@ -828,6 +860,9 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
     residual = np.full(k, np.inf)
     result = np.full(k, shooting.RESULTS.nonfinite)
     ok = regular.copy()
+    if _refills(static):
+        _continue_in_slots(static, width, x0l, sl, gl, dl, alpha0, z, total_it, residual, result, ok)
+        return z, residual, result, total_it, ok
     for stage in range(config.continuation_steps + 1):
         todo = np.flatnonzero(ok)
         if todo.size == 0:
@@ -842,3 +877,95 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
         z[todo[good]] = z_new[good]
         ok[todo[~good]] = False
     return z, residual, result, total_it, ok
+
+
+def _refills(static: _Static) -> bool:
+    """Whether the root finds run in refilled slots (``SingleShooting.refill``)."""
+    refill = static.config.refill
+    return jax.default_backend() != "cpu" if refill == "auto" else refill
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _advance(x0: Array, goals: Array, z0: Array, fresh: Array, state: dict, stop_at: Array, durations: Array | None,
+             static: _Static):
+    """``static.config.root`` (Levenberg-Marquardt) on every lane for at most ``stop_at``
+    trials in all, lanes ``fresh`` from ``z0``, the others on from ``state`` (``ffjax.slots``)."""
+    config = static.config
+
+    def one(x, g, z, f, s, stop, d):
+        state, finished, root = shooting.shooting_trials(static.problem(x, g, None, d), z, f, s, stop, config.steps,
+                                                         config.root)
+        return state, finished, root.z, root.residual, root.result, root.iterations
+
+    return over_devices(static.mesh, lambda *a: _in_groups(one, config.shoot_group, *a), x0, goals, z0, fresh, state,
+                        stop_at, durations)
+
+
+def _lane_state(static: _Static, z: np.ndarray) -> dict:
+    """The root finder's state of one lane, for its shapes (``ffjax.slots``)."""
+    shapes = jax.eval_shape(lambda zz: shooting.levenberg_marquardt_start(None, zz, static.config.root),
+                            jax.ShapeDtypeStruct(z.shape[1:], z.dtype))
+    return jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), shapes)
+
+
+def _slot_width(static: _Static, b: int) -> int:
+    return _continuation_width(static.config, b, mesh_size(static.mesh))
+
+
+def _shoot_in_slots(static: _Static, x0, goals, z0, dur, lanes=None) -> shooting.RootResult:
+    """:func:`_shoot` of ``lanes`` (default: all) in refilled slots; host arrays of those lanes."""
+    b = x0.shape[0]
+    lanes = np.arange(b) if lanes is None else np.asarray(lanes)
+    z0 = np.asarray(z0)
+    dl = None if dur is None else np.broadcast_to(np.asarray(dur, dtype=np.float64), (b,))
+    k = lanes.shape[0]
+    where = np.full(b, -1)
+    where[lanes] = np.arange(k)
+    z = np.array(z0[lanes])
+    residual, result, iterations = np.full(k, np.inf), np.full(k, shooting.RESULTS.nonfinite), np.zeros(k, np.int64)
+
+    def record(lane, zz, res, code, its):
+        i = where[lane]
+        z[i], residual[i], result[i], iterations[i] = zz, res, code, its
+
+    jobs = [(int(i), goals[i], z0[i]) for i in lanes]
+    run_in_slots(functools.partial(_slot_call, static), _lane_state(static, z0), _slot_width(static, b), jobs, x0, dl,
+                 static.config.refill_trials, record)
+    return shooting.RootResult(z=z, residual=residual, iterations=iterations, result=result)
+
+
+def _slot_call(static, xs, gs, zs, fresh, state, stop_at, ds):
+    """One call of :func:`_advance` on host arrays; host arrays out (the state too: its
+    next call then sees the same placement, one compilation with several devices)."""
+    out = _advance(jnp.asarray(xs), jnp.asarray(gs), jnp.asarray(zs), jnp.asarray(fresh), jax.tree.map(jnp.asarray, state),
+                   jnp.asarray(stop_at), None if ds is None else jnp.asarray(ds), static)
+    return jax.tree.map(np.asarray, out)
+
+
+def _continue_in_slots(static: _Static, width, x0l, sl, gl, dl, alpha0, z, total_it, residual, result, ok) -> None:
+    """The continuation's stages in refilled slots (in place): a lane's next stage starts
+    from its last as soon as that converges; a lane that fails a stage leaves."""
+    config = static.config
+    steps = config.continuation_steps
+    stage = np.zeros(ok.shape[0], np.int64)
+
+    def goal(i):
+        alpha = alpha0[i] + (1.0 - alpha0[i]) * stage[i] / steps
+        return sl[i] + alpha * (gl[i] - sl[i])
+
+    def follow(i, zz, res, code, its):
+        total_it[i] += its
+        residual[i], result[i] = res, code
+        if code != shooting.RESULTS.successful:
+            ok[i] = False
+            return None
+        z[i] = zz
+        if stage[i] == steps:
+            return None
+        stage[i] += 1
+        return goal(i), zz
+
+    robust = _robust_static(static)
+    jobs = [(int(i), goal(i), z[i]) for i in np.flatnonzero(ok)]
+    run_in_slots(functools.partial(_slot_call, robust), _lane_state(robust, z), width, jobs, x0l, dl,
+                 config.refill_trials, follow)

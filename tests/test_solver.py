@@ -99,6 +99,22 @@ def test_another_time_of_motion_compiles_nothing_again(batch):
         assert per_pair[i]["cost_optimal"] == pytest.approx(at4[i]["cost_optimal"], rel=1e-12)
 
 
+def test_refilled_slots_give_every_lane_its_own_result(batch):
+    """Root finds in refilled slots (``SingleShooting.refill``, the default on an
+    accelerator) in 2 slots for the 4 lanes: the fast path, the continuation's stages and
+    the neighbour rounds pass their lanes through the slots, and every lane ends as in the
+    fixture's calls (on a CPU, to the bit)."""
+    refilled = fs.solve(SYSTEM, STARTS, GOALS, 4.0, solver=dataclasses.replace(CONFIG, refill=True, refill_trials=3,
+                                                                               continuation_group=2))
+    assert [r["path"] for r in refilled.to_dicts()] == [r["path"] for r in batch.to_dicts()]
+    for name in ("iterations", "residual", "cost_optimal", "unknowns", "converged"):
+        np.testing.assert_array_equal(np.asarray(getattr(refilled, name)), np.asarray(getattr(batch, name)))
+    with pytest.raises(ValueError, match="refill_trials must be an integer >= 1"):
+        fs.SingleShooting(refill_trials=0)
+    with pytest.raises(ValueError, match="refill must be True, False or 'auto'"):
+        fs.SingleShooting(refill="yes")
+
+
 def _forward_numpy(system):
     f = jax.jit(lambda q, qd, u: dyn.forward_dynamics(system, q, qd, u))
     n = system.n_q

@@ -1,0 +1,83 @@
+"""Root finds of many lanes in a fixed number of vmapped slots, refilled as lanes finish.
+
+Under ``jax.vmap`` a ``while_loop`` runs every lane until the slowest one stops: in a call
+of ``B`` lanes that each take 2-30 Levenberg-Marquardt trials, every lane costs 30.  On an
+accelerator, whose lanes are cheap only while they fill it, that is most of the work of a
+planar2 study (the fast path's median lane takes 5 trials, its cap is 30; the continuation
+shoots each lane in up to four stages, each a barrier for all lanes).
+
+Here a jitted program advances ``width`` slots by at most ``trials`` trials each
+(:func:`ffjax.shooting.levenberg_marquardt_trials`: the same trials as one uninterrupted
+solve, in pieces); between calls the host takes the finished slots' results and gives
+those slots the next jobs of a queue.  A job is one root find (a lane, its goal and guess);
+``follow`` may queue another job for the same lane from its result (the continuation's
+next stage), so lanes run through their stages without waiting for each other.  Every
+lane's trials, hence its result, are those of its own root find alone: the same as in a
+call of any width (bitwise on a CPU; to rounding on a GPU, whose batched kernels may round
+by width).  One compilation per width and root finder.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Callable
+
+import jax
+import numpy as np
+
+# A job: (lane, goal, z0); ``follow(lane, z, residual, result, iterations)`` returns the
+# lane's next (goal, z0) or None.
+Job = tuple[int, np.ndarray, np.ndarray]
+
+
+def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0: np.ndarray,
+                 durations: np.ndarray | None, trials: int, follow: Callable | None = None) -> None:
+    """Run ``jobs`` through ``width`` slots of ``advance``.
+
+    ``advance(x0, goals, z0, fresh, state, stop_at, durations) -> (state, finished, z,
+    residual, result, iterations)`` is the jitted program over ``width`` lanes (host arrays
+    in, device arrays out); ``fresh`` lanes start a new root find from ``z0``, the others go
+    on from ``state``; ``stop_at`` is each lane's total trial count to stop at.  ``state``:
+    the root finder's state of one lane (any values; its shapes and dtypes).  ``x0`` and
+    ``durations`` are per lane of the caller (indexed by a job's lane).  Every finished job
+    calls ``follow(lane, z, residual, result, iterations)``, which may return the lane's
+    next ``(goal, z0)``.  Idle slots start from NaN (their root find ends at its first
+    trial) and copy the first job's other inputs."""
+    if not jobs:
+        return
+    queue = collections.deque(jobs)
+    lane0, goal0, z00 = jobs[0]
+    slot_lane = np.full(width, -1)
+    goals = np.repeat(np.asarray(goal0)[None], width, axis=0)
+    z0 = np.full((width,) + np.shape(z00), np.nan)
+    xs = np.repeat(np.asarray(x0[lane0])[None], width, axis=0)
+    ds = None if durations is None else np.full(width, durations[lane0], dtype=np.float64)
+    fresh = np.ones(width, bool)
+    state = jax.tree.map(lambda a: np.zeros((width,) + np.shape(a), np.asarray(a).dtype), state)
+    it = np.zeros(width, np.int64)
+    while True:
+        for slot in np.flatnonzero(slot_lane < 0):
+            if not queue:
+                break
+            lane, goal, guess = queue.popleft()
+            slot_lane[slot] = lane
+            goals[slot], z0[slot], xs[slot] = goal, guess, x0[lane]
+            if ds is not None:
+                ds[slot] = durations[lane]
+            fresh[slot], it[slot] = True, 0
+        if np.all(slot_lane < 0):
+            return
+        stop_at = it + trials
+        state, finished, z, residual, result, iterations = advance(xs, goals, z0, fresh, state, stop_at, ds)
+        finished, it = np.asarray(finished), np.array(state["it"])
+        fresh[:] = False
+        ended = np.flatnonzero(finished & (slot_lane >= 0))
+        if ended.size:
+            z, residual, result, iterations = (np.asarray(a) for a in (z, residual, result, iterations))
+        for slot in ended:
+            lane = int(slot_lane[slot])
+            slot_lane[slot] = -1
+            nxt = None if follow is None else follow(lane, z[slot], residual[slot], int(result[slot]), int(iterations[slot]))
+            if nxt is not None:
+                queue.appendleft((lane, nxt[0], nxt[1]))
+
