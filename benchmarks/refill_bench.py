@@ -40,16 +40,16 @@ def worker(args) -> None:
     from ffjax_staged import timed_solve
 
     pairs = random_pairs("planar2", args.n, args.seed)
-    refill = args.trials > 0
-    cfg = fs.SingleShooting(steps=args.steps, collocation="never", refill=refill,
-                            refill_trials=args.trials if refill else 2, shoot_group=None if args.vmap else "auto")
+    trials = args.trials[0]
+    refill = trials > 0
+    cfg = fs.SingleShooting(steps=args.steps, collocation="never", refill=refill, refill_trials=trials if refill else 2, shoot_group=None if args.vmap else "auto")
     runs = []
     for r in range(args.repeats):
         t = time.perf_counter()
         arrays, times = timed_solve(ffjax.planar2(), pairs[:, :2], pairs[:, 2:], 4.0, cfg)
         times["wall"] = time.perf_counter() - t
         runs.append(times)
-        print(f"refill trials {args.trials} call {r}: " + ", ".join(f"{k} {v:.2f}" for k, v in times.items()), flush=True)
+        print(f"refill trials {trials} call {r}: " + ", ".join(f"{k} {v:.2f}" for k, v in times.items()), flush=True)
     np.savez(args.out, **{k: np.asarray(v) for k, v in arrays.items()})
     with open(args.out + ".json", "w") as fh:
         json.dump(dict(runs=runs, backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),

@@ -1,10 +1,9 @@
 """Root finds of many lanes in a fixed number of vmapped slots, refilled as lanes finish.
 
 Under ``jax.vmap`` a ``while_loop`` runs every lane until the slowest one stops: in a call
-of ``B`` lanes that each take 2-30 Levenberg-Marquardt trials, every lane costs 30.  On an
-accelerator, whose lanes are cheap only while they fill it, that is most of the work of a
-planar2 study (the fast path's median lane takes 5 trials, its cap is 30; the continuation
-shoots each lane in up to four stages, each a barrier for all lanes).
+of lanes that take 2-30 Levenberg-Marquardt trials each, every lane costs the slowest's
+(planar2: the fast path's median lane takes 5 trials, its cap is 30; the continuation
+shoots a lane in up to four stages, each stage a barrier for all its lanes).
 
 Here a jitted program advances ``width`` slots by at most ``trials`` trials each
 (:func:`ffjax.shooting.levenberg_marquardt_trials`: the same trials as one uninterrupted
@@ -12,9 +11,9 @@ solve, in pieces); between calls the host takes the finished slots' results and 
 those slots the next jobs of a queue.  A job is one root find (a lane, its goal and guess);
 ``follow`` may queue another job for the same lane from its result (the continuation's
 next stage), so lanes run through their stages without waiting for each other.  Every
-lane's trials, hence its result, are those of its own root find alone: the same as in a
-call of any width (bitwise on a CPU; to rounding on a GPU, whose batched kernels may round
-by width).  One compilation per width and root finder.
+lane's trials are those of its own root find alone, whatever shares its call: on a CPU the
+results equal a solve without slots to the bit (``tests/test_solver.py``).  One
+compilation per width and root finder.
 """
 
 from __future__ import annotations
