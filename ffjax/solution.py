@@ -21,10 +21,10 @@ warm-started from the previous solution, with the more cautious Nielsen damping
 again), and the lanes still in it are shot in calls of ``continuation_group`` lanes.  A
 lane the continuation misses too starts from the unknowns of the nearest solved pair of its
 batch (``neighbour_rounds``; its result may then depend on its batch).  The path that
-converged is recorded.  With ``refill`` the fast path, the continuation and the
-neighbour rounds run their lanes through refilled slots (:mod:`ffjax.slots`): a lane that
-has finished gives its slot to the next, instead of every lane of a call running until
-the slowest stops.
+converged is recorded.  On an accelerator (``refill``) the fast path, the continuation
+and the neighbour rounds run their lanes through refilled slots (:mod:`ffjax.slots`): a
+lane that has finished gives its slot to the next, instead of every lane of a call running
+until the slowest stops.
 
 Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
 collocation from the straight line, its multipliers as costates, then multiple shooting on
@@ -130,13 +130,13 @@ class SingleShooting:
     # finished lane's slot taking the next lane (or the lane's next continuation stage)
     # after every ``refill_trials`` trials, instead of calls in which every lane runs until
     # the slowest stops.  The same trials per lane, so the same results (bitwise on a CPU).
-    # "auto": on an accelerator, not on a CPU (whose lanes run one after another already,
-    # each to its own end).  Opt-in (False) until measured on a GPU: on the 2-core CPU
-    # with every call one vmap (``shoot_group=None``, 64 planar2 pairs,
-    # ``benchmarks/refill_bench.py --vmap``) the compiled solve took 242 s against 266 s,
-    # bitwise equal, the fast path no faster (45.4 s against 45.5 s: a vmap's per-trial
-    # cost there falls less than its width).  Read on the host alone: not in the jit key.
-    refill: bool | str = dataclasses.field(default=False, compare=False)
+    # "auto" (the default): on an accelerator, not on a CPU (whose lanes run one after
+    # another already, each to its own end).  One H100, 20,000 planar2 study pairs
+    # (``benchmarks/refill_bench.py --n 20000``): the compiled solve 47.5 s against 54.4 s
+    # (fast path 6.3 s against 10.8 s, continuation 22.4 s against 25.1 s), with its
+    # compilation 130.2 s against 138.5 s; every pair on the same path, the same 17,945
+    # converged, costs within 4.5e-10 relative.  Read on the host alone: not in the jit key.
+    refill: bool | str = dataclasses.field(default="auto", compare=False)
     refill_trials: int = dataclasses.field(default=2, compare=False)
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)

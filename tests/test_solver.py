@@ -100,7 +100,8 @@ def test_another_time_of_motion_compiles_nothing_again(batch):
 
 
 def test_refilled_slots_give_every_lane_its_own_result(batch):
-    """Root finds in refilled slots (``SingleShooting.refill``) in 2 slots for the 4 lanes: the fast path, the continuation's stages and
+    """Root finds in refilled slots (``SingleShooting.refill``, the default on an
+    accelerator) in 2 slots for the 4 lanes: the fast path, the continuation's stages and
     the neighbour rounds pass their lanes through the slots, and every lane ends as in the
     fixture's calls (on a CPU, to the bit)."""
     refilled = fs.solve(SYSTEM, STARTS, GOALS, 4.0, solver=dataclasses.replace(CONFIG, refill=True, refill_trials=3,
