@@ -35,7 +35,7 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
 
     ``advance(x0, goals, z0, fresh, state, stop_at, durations) -> (state, finished, z,
     residual, result, iterations)`` is the jitted program over ``width`` lanes (host arrays
-    in, device arrays out); ``fresh`` lanes start a new root find from ``z0``, the others go
+    in and out); ``fresh`` lanes start a new root find from ``z0``, the others go
     on from ``state``; ``stop_at`` is each lane's total trial count to stop at.  ``state``:
     the root finder's state of one lane (any values; its shapes and dtypes).  ``x0`` and
     ``durations`` are per lane of the caller (indexed by a job's lane).  Every finished job
@@ -79,4 +79,3 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
             nxt = None if follow is None else follow(lane, z[slot], residual[slot], int(result[slot]), int(iterations[slot]))
             if nxt is not None:
                 queue.appendleft((lane, nxt[0], nxt[1]))
-
