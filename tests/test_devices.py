@@ -92,3 +92,55 @@ def test_over_devices_splits_the_batch_in_a_two_device_process():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     run = subprocess.run([sys.executable, "-c", CHILD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stderr[-3000:]
+
+
+SLOTS_CHILD = r"""
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from ffjax.devices import over_devices, pairs_mesh
+from ffjax.slots import run_in_slots
+mesh = pairs_mesh()
+compiles = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **_: compiles.append(event) if event == "/jax/core/compile/backend_compile_duration" else None)
+
+def one(z0, fresh, s, stop):  # a root find that needs z0[0] trials, each adding 1 to z[1]
+    s = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), dict(it=jnp.asarray(0), z=z0), s)
+    s = jax.lax.while_loop(lambda c: (c["it"] < stop) & (c["it"] < c["z"][0]),
+                           lambda c: dict(it=c["it"] + 1, z=c["z"] + jnp.array([0.0, 1.0])), s)
+    done = ~(s["it"] < s["z"][0])
+    return s, done, s["z"], jnp.zeros(()), jnp.zeros((), int), s["it"] - 1
+
+@jax.jit
+def program(z0, fresh, state, stop):
+    return over_devices(mesh, jax.vmap(one), z0, fresh, state, stop)
+
+calls = []  # compile events so far, after each call
+
+def advance(xs, goals, z0, fresh, state, stop_at, ds):
+    out = program(jnp.asarray(z0), jnp.asarray(fresh), jax.tree.map(jnp.asarray, state), jnp.asarray(stop_at))
+    calls.append(len(compiles))
+    assert len(out[0]["it"].sharding.device_set) == 2
+    return jax.tree.map(np.asarray, out)
+
+needs = [3, 1, 4, 1, 5, 9, 2]
+jobs = [(i, np.zeros(1), np.array([float(n), 10.0 * i])) for i, n in enumerate(needs)]
+seen = {}
+run_in_slots(advance, dict(it=np.asarray(0), z=np.zeros(2)), 4, jobs, np.zeros((7, 1)), None, 2,
+             lambda lane, z, r, code, its: seen.__setitem__(lane, (z, its)))
+assert sorted(seen) == list(range(7))
+for i, n in enumerate(needs):
+    z, its = seen[i]
+    assert its == n - 1 and z.tolist() == [n, 10.0 * i + n], (i, z, its)
+assert len(calls) > 3 and calls[0] > 0 and calls[-1] == calls[0], calls  # host state in and out: compiled once
+print("ok")
+"""
+
+
+def test_refilled_slots_over_two_devices_compile_once():
+    """``ffjax.slots`` with a program split over 2 devices: every job gets its own trials,
+    and the state's round trip through the host keeps one compilation."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    run = subprocess.run([sys.executable, "-c", SLOTS_CHILD], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stderr[-3000:]
