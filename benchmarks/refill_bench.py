@@ -9,6 +9,7 @@ its own process (its own compilation): the first call with compilation (jax's co
 events apart), then ``--repeats - 1`` compiled calls; the stage split of every call
 (``benchmarks/ffjax_staged.py``).  Per pair the results are compared with refill off:
 converged flag, path, iteration counts and the relative difference of the optimal costs.
+The per-pair flags, paths and trial counts (total and fast path) go into the results too.
 Writes ``benchmarks/results/refill_bench_<backend>.json`` (``--tag`` to change).
 """
 
@@ -107,8 +108,10 @@ def main() -> None:
                 if args.repeats > 1:
                     row["compiled_speedup_vs_off"] = rows[0]["compiled_call_s"] / last["wall"]
                 row["first_call_speedup_vs_off"] = rows[0]["first_call_s"] / first["wall"]
+            # Per pair, for the trial counts of each stage: the fast path's and the total.
+            row["per_pair"] = {k: arrays[trials][k].tolist() for k in ("converged", "path", "iterations", "shoot_iterations")}
             rows.append(row)
-            print(json.dumps({k: v for k, v in row.items() if not k.startswith("stages")}), flush=True)
+            print(json.dumps({k: v for k, v in row.items() if not k.startswith("stages") and k != "per_pair"}), flush=True)
     doc = dict(command="PYTHONPATH=. python benchmarks/refill_bench.py " + " ".join(sys.argv[1:]), n=args.n, vmap=args.vmap,
                seed=args.seed, steps=args.steps, date=time.strftime("%Y-%m-%d %H:%M"), machine=platform.machine(),
                cpus=os.cpu_count(), python=platform.python_version(), device=info["device"], devices=info["devices"],
