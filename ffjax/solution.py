@@ -627,12 +627,9 @@ def _from_neighbours(static: _Static, out: dict, x0, starts, goals, dur) -> None
     if not config.robust or config.neighbour_rounds == 0:
         return
     b = x0.shape[0]
-    devices = mesh_size(static.mesh)
-    width = _continuation_width(config, b, devices)
     points = np.concatenate([np.asarray(starts), np.asarray(goals)], axis=1)
     durations = np.zeros(b) if dur is None else np.asarray(dur, dtype=np.float64)
     dl = None if dur is None else durations
-    shoot = _robust_shooter(static)
     tried = np.full(b, -1)  # the neighbour each lane last started from
     for _ in range(config.neighbour_rounds):
         todo = np.flatnonzero(out["path"] < 0)
@@ -644,16 +641,23 @@ def _from_neighbours(static: _Static, out: dict, x0, starts, goals, dur) -> None
         tried[lanes] = near
         guess = np.full_like(out["z"], np.nan)
         guess[lanes] = out["z"][near]
-        if _refills(static):
-            root = _shoot_in_slots(_robust_static(static), x0, goals, guess, dl, lanes)
-            z, residual, result, it = root.z, root.residual, root.result, root.iterations
-        else:
-            z, residual, result, it = _in_padded_groups(shoot, width, lanes, x0, goals, guess, dl, nan_padded=2,
-                                                        devices=devices)
+        z, residual, result, it = _shoot_robust(static, lanes, x0, goals, guess, dl)
         out["iterations"][lanes] += it
         good = result == shooting.RESULTS.successful
         done = lanes[good]
         out["z"][done], out["residual"][done], out["result"][done], out["path"][done] = z[good], residual[good], result[good], 6
+
+
+def _shoot_robust(static: _Static, lanes, x0, goals, z0, dl):
+    """The robust root finder on ``lanes`` of the batch (host arrays of the batch; ``z0``
+    NaN off them): in refilled slots, or in calls of ``_continuation_width`` lanes.
+    Returns ``(z, residual, result, iterations)`` of those lanes."""
+    if _refills(static):
+        root = _shoot_in_slots(_robust_static(static), x0, goals, z0, dl, lanes)
+        return root.z, root.residual, root.result, root.iterations
+    devices = mesh_size(static.mesh)
+    width = _continuation_width(static.config, x0.shape[0], devices)
+    return _in_padded_groups(_robust_shooter(static), width, lanes, x0, goals, z0, dl, nan_padded=2, devices=devices)
 
 
 def _robust_static(static: _Static) -> _Static:
@@ -845,7 +849,6 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
                                      None if dd is None else jnp.asarray(dd))
         return sing, z_try
 
-    shoot = _robust_shooter(static)
     alpha0 = np.full(k, 0.5)
     z = None
     regular = np.zeros(k, bool)
@@ -867,6 +870,7 @@ def _continuation(static: _Static, x0, starts, goals, lanes, dur=None):
     if _refills(static):
         _continue_in_slots(static, width, x0l, sl, gl, dl, alpha0, z, total_it, residual, result, ok)
         return z, residual, result, total_it, ok
+    shoot = _robust_shooter(static)
     for stage in range(config.continuation_steps + 1):
         todo = np.flatnonzero(ok)
         if todo.size == 0:
