@@ -17,6 +17,7 @@ removed when the call returns.
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 
 import jax
@@ -41,6 +42,7 @@ def _timed_stages(times: dict, first_shoot: dict):
     depth = [0]
 
     def wrap(name, fn):
+        @functools.wraps(fn)  # a compile_ahead.Ahead's jitted function with it
         def timed(*a, **k):
             outer = depth[0] == 0
             depth[0] += 1

@@ -47,13 +47,8 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
     queue = collections.deque(jobs)
     lane0, goal0, z00 = jobs[0]
     slot_lane = np.full(width, -1)
-    goals = np.repeat(np.asarray(goal0)[None], width, axis=0)
-    z0 = np.full((width,) + np.shape(z00), np.nan)
-    xs = np.repeat(np.asarray(x0[lane0])[None], width, axis=0)
-    ds = None if durations is None else np.full(width, durations[lane0], dtype=np.float64)
-    fresh = np.ones(width, bool)
-    state = jax.tree.map(lambda a: np.zeros((width,) + np.shape(a), np.asarray(a).dtype), state)
-    it = np.zeros(width, np.int64)
+    xs, goals, z0, fresh, state, it, ds = idle_slots(state, width, x0[lane0], goal0, z00,
+                                                     None if durations is None else durations[lane0])
     while True:
         for slot in np.flatnonzero(slot_lane < 0):
             if not queue:
@@ -79,3 +74,19 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
             nxt = None if follow is None else follow(lane, z[slot], residual[slot], int(result[slot]), int(iterations[slot]))
             if nxt is not None:
                 queue.appendleft((lane, nxt[0], nxt[1]))
+
+
+def idle_slots(state: dict, width: int, x0: np.ndarray, goal: np.ndarray, z: np.ndarray, duration) -> tuple:
+    """The host arrays of ``width`` idle slots as :func:`run_in_slots` starts them: ``(xs,
+    goals, z0, fresh, state, it, durations)``, ``x0``, ``goal`` and ``duration`` (or
+    ``None``) of one lane in every slot, NaN guesses of ``z``'s shape, every slot fresh at
+    trial 0; ``advance`` is called with ``stop_at = it + trials``.  Their shapes and dtypes
+    are those of every call (:mod:`ffjax.compile_ahead` compiles ``advance`` for them)."""
+    xs = np.repeat(np.asarray(x0)[None], width, axis=0)
+    goals = np.repeat(np.asarray(goal)[None], width, axis=0)
+    z0 = np.full((width,) + np.shape(z), np.nan)
+    fresh = np.ones(width, bool)
+    state = jax.tree.map(lambda a: np.zeros((width,) + np.shape(a), np.asarray(a).dtype), state)
+    it = np.zeros(width, np.int64)
+    ds = None if duration is None else np.full(width, duration, dtype=np.float64)
+    return xs, goals, z0, fresh, state, it, ds

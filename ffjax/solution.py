@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ffjax import ocp, openloop, shooting
+from ffjax import compile_ahead, ocp, openloop, shooting
 from ffjax.collocation_stage import CollocationStage, default_stage, solve_by_collocation, with_mesh
 from ffjax.constant import Constant
 from ffjax.devices import mesh_size, over_devices, pairs_mesh, spread
@@ -61,7 +61,7 @@ from ffjax.ik import initial_state, inverse_kinematics
 from ffjax.integrate import rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
 from ffjax.reference import default_ramp, straight_line
-from ffjax.slots import run_in_slots
+from ffjax.slots import idle_slots, run_in_slots
 from ffjax.system import System
 
 Array = jax.Array
@@ -138,6 +138,13 @@ class SingleShooting:
     # converged, costs within 4.5e-10 relative.  Read on the host alone: not in the jit key.
     refill: bool | str = dataclasses.field(default="auto", compare=False)
     refill_trials: int = dataclasses.field(default=2, compare=False)
+    # The later stages' programs (the fast path's and the robust root finder's, the
+    # continuation's straight line at its width, the record) compiled in background threads
+    # (``ffjax.compile_ahead``) while a batch's straight line compiles and runs, instead of
+    # each when its stage is reached: the same programs, so the same results.  "auto" (the
+    # default): on an accelerator, for a batch of more than one pair (a CPU has the cores
+    # of its own computation to share).  Read on the host alone: not in the jit key.
+    compile_ahead: bool | str = dataclasses.field(default="auto", compare=False)
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
     # Which pairs go through direct collocation and graded multiple shooting
@@ -155,8 +162,9 @@ class SingleShooting:
         rounds = self.neighbour_rounds
         if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
             raise ValueError(f"SingleShooting.neighbour_rounds must be an integer >= 0, got {rounds!r}")
-        if self.refill not in (True, False, "auto"):
-            raise ValueError(f"SingleShooting.refill must be True, False or 'auto', got {self.refill!r}")
+        for name in ("refill", "compile_ahead"):
+            if getattr(self, name) not in (True, False, "auto"):
+                raise ValueError(f"SingleShooting.{name} must be True, False or 'auto', got {getattr(self, name)!r}")
         trials = self.refill_trials
         if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
             raise ValueError(f"SingleShooting.refill_trials must be an integer >= 1, got {trials!r}")
@@ -312,6 +320,7 @@ def _over_batch(one, *args):
     return jax.vmap(one)(*args)
 
 
+@compile_ahead.ahead
 @functools.partial(jax.jit, static_argnames=("static",))
 def _prepare(x0: Array, starts: Array, goals: Array, static: _Static, durations: Array | None = None):
     """Straight line and linear-adjoint guess for a batch of pairs (rest to rest)."""
@@ -330,6 +339,7 @@ def _prepare(x0: Array, starts: Array, goals: Array, static: _Static, durations:
     return over_devices(static.mesh, lambda *a: _over_batch(one, *a), x0, starts, goals, durations)
 
 
+@compile_ahead.ahead
 @functools.partial(jax.jit, static_argnames=("static",))
 def _shoot(x0: Array, goals: Array, z0: Array, static: _Static, goal_velocities: Array | None = None,
            durations: Array | None = None) -> shooting.RootResult:
@@ -416,6 +426,7 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, 
     return running[0], running[1], jnp.max(jnp.abs(u)), pos_err, vel_err, traj
 
 
+@compile_ahead.ahead
 @functools.partial(jax.jit, static_argnames=("static",))
 def _finalize(x0: Array, goals: Array, z: Array, static: _Static, goal_velocities: Array | None = None,
               durations: Array | None = None):
@@ -537,20 +548,27 @@ def _solve_batch(system, x0, starts, goals, durations, config, cost, quad, *, go
     # The durations are traced: one compilation for every time of motion.
     static = _Static(Constant(system), None, cost, quad, config, mesh=pairs_mesh())
     dur = jnp.asarray(durations)
-    paper = _solve_paper_problem(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), dur)
     extras = goal_velocities is not None or initial_velocities is not None or wrench is not ocp.no_wrench
+    paper = _solve_paper_problem(static, np.asarray(x0), np.asarray(starts), np.asarray(goals), dur, record_ahead=not extras)
     if not extras:
         return _record(static, paper, jnp.asarray(x0), jnp.asarray(goals), None, dur)
     return _homotopy(static, paper, np.asarray(x0), np.asarray(goals), goal_velocities, initial_velocities, wrench, dur)
 
 
-def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
+def _solve_paper_problem(static: _Static, x0, starts, goals, dur, record_ahead: bool = False) -> dict:
     """Rest to rest, no wrench: straight line, guess, fast path, then for the rest the
-    continuation, the neighbour rounds and the collocation stage."""
+    continuation, the neighbour rounds and the collocation stage.  ``record_ahead``: the
+    record (``_finalize``) follows with these pairs, compile it ahead too."""
     config = static.config
     if static.cost is not ocp.torque_norm:
         return _from_torque_optimum(static, x0, starts, goals, dur)
-    cost_s, peak_s, singular, z0 = _prepare(jnp.asarray(x0), jnp.asarray(starts), jnp.asarray(goals), static, dur)
+    x0j, sj, gj = jnp.asarray(x0), jnp.asarray(starts), jnp.asarray(goals)
+    if _compiles_ahead(static, x0.shape[0]) and not _collocation_first(static):
+        # The straight line traced here (its call below reuses the trace): the shape of its
+        # guess is that of the later programs' unknowns.
+        z_shape = _prepare.jitted.lower(x0j, sj, gj, static, dur).out_info[3]
+        _submit_later_stages(static, x0, starts, goals, z_shape, dur, record_ahead)
+    cost_s, peak_s, singular, z0 = _prepare(x0j, sj, gj, static, dur)
     if _collocation_first(static):
         b = x0.shape[0]
         out = dict(z=np.full(np.shape(z0), np.nan), residual=np.full(b, np.nan),
@@ -571,6 +589,42 @@ def _solve_paper_problem(static: _Static, x0, starts, goals, dur) -> dict:
     if static.config.collocation == "fallback":
         _collocate_failed(static, out, out["path"] >= 0, x0, starts, goals, dur)
     return out
+
+
+def _compiles_ahead(static: _Static, b: int) -> bool:
+    """Whether the later stages' programs compile in the background (``SingleShooting.compile_ahead``)."""
+    flag = static.config.compile_ahead
+    return (jax.default_backend() != "cpu" and b > 1) if flag == "auto" else flag
+
+
+def _submit_later_stages(static: _Static, x0, starts, goals, z: jax.ShapeDtypeStruct, dur, record: bool) -> None:
+    """Submit to :mod:`ffjax.compile_ahead` the programs that the fast path, the robust mode
+    and (with ``record``) the record of this batch call, for the arguments they will be
+    called with (host arrays of the same shapes and dtypes; ``z``: the guesses')."""
+    config = static.config
+    b = x0.shape[0]
+    width = _continuation_width(config, b, mesh_size(static.mesh))
+    lane_z = np.zeros((1,) + tuple(z.shape[1:]), z.dtype)
+    d = None if dur is None else np.zeros(width, np.float64)
+
+    def root_finder(s: _Static, fast: bool):
+        if _refills(s) and isinstance(s.config.root, shooting.LevenbergMarquardt):  # slots of _slot_width lanes
+            xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(s, lane_z), width, x0[0], goals[0], lane_z[0],
+                                                          None if dur is None else 0.0)
+            compile_ahead.submit(_advance, xs, gs, zs, fresh, state, it + config.refill_trials, ds, s)
+        elif fast:  # the whole batch: the prepared guesses (device arrays), the batch's durations
+            compile_ahead.submit(_shoot, x0, goals, z, s, None, dur)
+        else:  # _robust_shooter's host arrays
+            compile_ahead.submit(_shoot, *(np.zeros((width,) + a.shape[1:], a.dtype) for a in (x0, goals, lane_z)), s,
+                                 None, d)
+
+    root_finder(static, fast=True)
+    if config.robust:
+        root_finder(_robust_static(static), fast=False)
+        if width != b:  # the continuation's straight line at its width
+            compile_ahead.submit(_prepare, *(np.zeros((width,) + a.shape[1:], a.dtype) for a in (x0, starts, goals)), static, d)
+    if record:
+        compile_ahead.submit(_finalize, x0, goals, np.zeros((b,) + tuple(z.shape[1:]), z.dtype), static, None, dur)
 
 
 def _collocation_first(static: _Static) -> bool:
@@ -893,6 +947,7 @@ def _refills(static: _Static) -> bool:
     return jax.default_backend() != "cpu" if refill == "auto" else refill
 
 
+@compile_ahead.ahead
 @functools.partial(jax.jit, static_argnames=("static",))
 def _advance(x0: Array, goals: Array, z0: Array, fresh: Array, state: dict, stop_at: Array, durations: Array | None,
              static: _Static):
