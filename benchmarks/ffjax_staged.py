@@ -10,7 +10,8 @@ another count as the outer one).  Host work (IK of the starts, validation, the c
 test) is ``total`` minus the stages.  The first call for a batch size includes
 compilation; call again for run time.  ``compile`` in the times is the sum of jax's own
 compile events during the call (tracing, lowering to MLIR, the backend's compilation), so
-a single call gives its compile time apart too.  Nothing in ffjax changes: the wrappers and listener are
+a single call gives its compile time apart too; with ``SingleShooting.compile_ahead`` the
+events of the worker threads count as well, so that sum can exceed the call's wall time.  Nothing in ffjax changes: the wrappers and listener are
 removed when the call returns.
 """
 

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ffjax import ocp
+from ffjax.linalg import lstsq_tall
 from ffjax.scalarize import fold
 
 Array = jax.Array
@@ -77,5 +78,5 @@ def linear_adjoint_costates(problem: ocp.Problem, t: Array, x: Array, u: Array) 
     sw = jnp.sqrt(0.5 * w)[:, None]
     a = (sw[:, :, None] * gk).reshape(-1, problem.n_terminal)
     b = (sw * (u - uc)).reshape(-1)
-    nu = jnp.linalg.lstsq(a, b)[0]
+    nu = lstsq_tall(a, b)  # not jnp.linalg.lstsq: its SVD allocates an (m, m) U on a GPU
     return phis[:, :, :-1] @ nu + phis[:, :, -1], nu

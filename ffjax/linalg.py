@@ -87,3 +87,34 @@ def solve(a: Array, b: Array) -> Array:
             x[i][c] = s / rows[i][i]
     out = jnp.stack([jnp.stack(r) for r in x])
     return out[:, 0] if vec else out
+
+
+def lstsq_tall(a: Array, b: Array) -> Array:
+    """``jnp.linalg.lstsq(a, b)[0]`` for a tall ``a`` (m, n) with few columns, ``b`` (m,):
+    the minimum-norm least-squares solution, singular values below ``eps * m`` times the
+    largest cut off (``jnp``'s default ``rcond`` for m >= n), without an SVD of ``a``.
+
+    A thin QR by classical Gram-Schmidt with one reorthogonalization (elementwise sums over
+    the m rows; a column left with almost nothing of its own after the projections gets a
+    zero in Q), then ``lstsq`` of the n x n ``R`` with the same cut-off: ``R`` has ``a``'s
+    singular values.  ``jnp.linalg.lstsq`` on a GPU runs an SVD that allocates the full
+    m x m U for n <= 32 (jax's Jacobi path, which has no economy mode there): for the
+    linear-adjoint guess of a planar2 pair (m about 600, n = 4) 2.9 MB per pair, 57 GB for
+    a batch of 20,000."""
+    m, n = a.shape
+    cut = jnp.finfo(a.dtype).eps * max(m, n)
+    scale = jnp.max(jnp.sqrt(jnp.sum(a * a, axis=0)))
+    qs, r = [], jnp.zeros((n, n), a.dtype)
+    for j in range(n):
+        v, coef = a[:, j], jnp.zeros(n, a.dtype)
+        for _ in range(2 if j else 0):  # classical Gram-Schmidt, twice
+            q = jnp.stack(qs, axis=1)
+            c = jnp.sum(q * v[:, None], axis=0)
+            v = v - jnp.sum(q * c[None, :], axis=1)
+            coef = coef.at[:j].add(c)
+        norm = jnp.sqrt(jnp.sum(v * v))
+        own = norm > cut * scale
+        qs.append(jnp.where(own, v / jnp.where(own, norm, 1.0), 0.0))
+        r = r.at[:, j].set(coef.at[j].set(jnp.where(own, norm, 0.0)))
+    q = jnp.stack(qs, axis=1)
+    return jnp.linalg.lstsq(r, jnp.sum(q * b[:, None], axis=0), rcond=cut)[0]

@@ -24,7 +24,8 @@ batch (``neighbour_rounds``; its result may then depend on its batch).  The path
 converged is recorded.  On an accelerator (``refill``) the fast path, the continuation
 and the neighbour rounds run their lanes through refilled slots (:mod:`ffjax.slots`): a
 lane that has finished gives its slot to the next, instead of every lane of a call running
-until the slowest stops.
+until the slowest stops; there the later stages' programs also compile in background
+threads while the straight line compiles and runs (:mod:`ffjax.compile_ahead`).
 
 Collocation stage (``SingleShooting.collocation``, :mod:`ffjax.collocation_stage`): direct
 collocation from the straight line, its multipliers as costates, then multiple shooting on
