@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import threading
@@ -83,20 +82,16 @@ def main() -> None:
         return worker(args)
     sys.path.insert(0, HERE)
     from refill_bench import compare
+    from worker_process import run_worker
 
     rows, arrays = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for ahead in ("off", "on"):
-            out = os.path.join(tmp, ahead)
-            cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--ahead", ahead, "--n", str(args.n),
-                   "--seed", str(args.seed), "--steps", str(args.steps), "--repeats", str(args.repeats),
-                   "--refill", args.refill, "--out", out] + (["--vmap"] if args.vmap else [])
             t = time.perf_counter()
-            subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=os.path.dirname(HERE)))
-            with open(out + ".json") as fh:
-                info = json.load(fh)
-            data = np.load(out + ".npz")
-            arrays[ahead] = {k: data[k] for k in data.files}
+            info, arrays[ahead] = run_worker(__file__, ["--ahead", ahead, "--n", str(args.n), "--seed", str(args.seed),
+                                                        "--steps", str(args.steps), "--repeats", str(args.repeats),
+                                                        "--refill", args.refill] + (["--vmap"] if args.vmap else []),
+                                             os.path.join(tmp, ahead))
             first, last = info["runs"][0], info["runs"][-1]
             row = dict(compile_ahead=ahead == "on", process_s=time.perf_counter() - t, first_call_s=first["wall"],
                        compile_events_s=first["compile"], backend_compile_main_s=first["backend_compile_main"],

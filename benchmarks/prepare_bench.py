@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -54,7 +53,7 @@ def worker(args) -> None:
         out = jax.block_until_ready(compiled(*arguments))
         runs.append(time.perf_counter() - t)
     stats = jax.devices()[0].memory_stats() or {}
-    np.save(args.out + ".npy", np.asarray(out[3]))
+    np.savez(args.out + ".npz", z0=np.asarray(out[3]))
     with open(args.out + ".json", "w") as fh:
         json.dump(dict(variant=args.variant, compile_s=compile_s, run_s=runs, best_run_s=min(runs),
                        peak_bytes_in_use=stats.get("peak_bytes_in_use"), backend=jax.default_backend(),
@@ -73,16 +72,16 @@ def main() -> None:
     args = ap.parse_args()
     if args.worker:
         return worker(args)
+    sys.path.insert(0, HERE)
+    from worker_process import run_worker
+
     rows, guesses = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for variant in ("svd", "qr"):
-            out = os.path.join(tmp, variant)
-            subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", "--variant", variant, "--n", str(args.n),
-                            "--seed", str(args.seed), "--repeats", str(args.repeats), "--out", out], check=True,
-                           env=dict(os.environ, PYTHONPATH=os.path.dirname(HERE)))
-            with open(out + ".json") as fh:
-                rows.append(json.load(fh))
-            guesses[variant] = np.load(out + ".npy")
+            info, data = run_worker(__file__, ["--variant", variant, "--n", str(args.n), "--seed", str(args.seed),
+                                               "--repeats", str(args.repeats)], os.path.join(tmp, variant))
+            rows.append(info)
+            guesses[variant] = data["z0"]
             print(json.dumps(rows[-1]), flush=True)
     a, b = guesses["svd"], guesses["qr"]
     regular = np.all(np.isfinite(a), axis=1)

@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -84,20 +83,18 @@ def main() -> None:
     args = ap.parse_args()
     if args.worker:
         return worker(args)
+    sys.path.insert(0, HERE)
+    from worker_process import run_worker
+
     variants = [0] + list(args.trials)
     rows, arrays = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for trials in variants:
-            out = os.path.join(tmp, f"t{trials}")
-            cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--n", str(args.n), "--seed", str(args.seed),
-                   "--steps", str(args.steps), "--trials", str(trials), "--repeats", str(args.repeats), "--out", out]
-            cmd += ["--vmap"] if args.vmap else []
             t = time.perf_counter()
-            subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=os.path.dirname(HERE)))
-            with open(out + ".json") as fh:
-                info = json.load(fh)
-            data = np.load(out + ".npz")
-            arrays[trials] = {k: data[k] for k in data.files}
+            info, arrays[trials] = run_worker(__file__, ["--n", str(args.n), "--seed", str(args.seed), "--steps",
+                                                         str(args.steps), "--trials", str(trials), "--repeats",
+                                                         str(args.repeats)] + (["--vmap"] if args.vmap else []),
+                                              os.path.join(tmp, f"t{trials}"))
             first, last = info["runs"][0], info["runs"][-1]
             row = dict(refill=trials > 0, refill_trials=trials or None, process_s=time.perf_counter() - t,
                        first_call_s=first["wall"], compile_s=first["compile"], stages_first=first,

@@ -1,0 +1,27 @@
+"""A benchmark variant in a process of its own (its own compilation): the script again with
+``--worker``, its results read back from the files it wrote."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def run_worker(script: str, args: list[str], out: str) -> tuple[dict, dict]:
+    """Run ``python script --worker *args --out out`` with the repository on its path; returns
+    the JSON it wrote to ``out.json`` and the arrays of ``out.npz`` (empty where it wrote none)."""
+    cmd = [sys.executable, os.path.abspath(script), "--worker", *args, "--out", out]
+    subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=os.path.dirname(HERE)))
+    with open(out + ".json") as fh:
+        info = json.load(fh)
+    arrays = {}
+    if os.path.exists(out + ".npz"):
+        with np.load(out + ".npz") as data:
+            arrays = {k: data[k] for k in data.files}
+    return info, arrays
