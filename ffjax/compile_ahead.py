@@ -15,7 +15,10 @@ same program a second time.
 Only the time of the first call changes: a compilation that fails in the worker is logged
 and the call compiles as it would have; a worker that lowered other arguments than the
 call's (another shape, another thread-local jax setting, which is part of jax's cache key)
-has compiled a program nobody calls, and the call compiles its own.
+has compiled a program nobody calls, and the call compiles its own.  A program submitted for
+a stage the batch turns out not to need (no lane left for the continuation) goes on
+compiling after the solve returns, for the next batch of the same shapes; the interpreter
+waits for it at exit.
 """
 
 from __future__ import annotations
@@ -115,4 +118,4 @@ def wait(fn: Ahead, *args, **kwargs) -> None:
 def pending() -> int:
     """The submitted compilations not finished yet."""
     with _LOCK:
-        return sum(1 for f in _PENDING.values() if f is not None and not f.done())
+        return sum(1 for f in _PENDING.values() if not f.done())
