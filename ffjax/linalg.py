@@ -99,8 +99,9 @@ def lstsq_tall(a: Array, b: Array) -> Array:
     zero in Q), then ``lstsq`` of the n x n ``R`` with the same cut-off: ``R`` has ``a``'s
     singular values.  ``jnp.linalg.lstsq`` on a GPU runs an SVD that allocates the full
     m x m U for n <= 32 (jax's Jacobi path, which has no economy mode there): for the
-    linear-adjoint guess of a planar2 pair (m about 600, n = 4) 2.9 MB per pair, 57 GB for
-    a batch of 20,000."""
+    linear-adjoint guess of a planar2 pair (m = 606, n = 4) 2.9 MB per pair: at 20,000 pairs
+    the straight line and guess peaked at 61.7 GB in 8.17 s on one H200, with this 10.3 GB
+    in 0.217 s (``benchmarks/prepare_bench.py``)."""
     m, n = a.shape
     cut = jnp.finfo(a.dtype).eps * max(m, n)
     scale = jnp.max(jnp.sqrt(jnp.sum(a * a, axis=0)))
