@@ -38,6 +38,7 @@ def worker(args) -> None:
     from ffjax import solution as fs
     from ffjax.study import random_pairs
     from ffjax_staged import timed_solve
+    from worker_process import save_worker
 
     backend_s = {"main": 0.0, "workers": 0.0}
 
@@ -59,10 +60,7 @@ def worker(args) -> None:
         times.update({f"backend_compile_{k}": backend_s[k] - before[k] for k in backend_s})
         runs.append(times)
         print(f"compile_ahead {args.ahead} call {r}: " + ", ".join(f"{k} {v:.2f}" for k, v in times.items()), flush=True)
-    np.savez(args.out, **{k: np.asarray(v) for k, v in arrays.items()})
-    with open(args.out + ".json", "w") as fh:
-        json.dump(dict(runs=runs, backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-                       devices=len(jax.devices()), jax=jax.__version__), fh)
+    save_worker(args.out, arrays, runs=runs)
 
 
 def main() -> None:

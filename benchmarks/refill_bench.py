@@ -38,6 +38,7 @@ def worker(args) -> None:
     from ffjax import solution as fs
     from ffjax.study import random_pairs
     from ffjax_staged import timed_solve
+    from worker_process import save_worker
 
     pairs = random_pairs("planar2", args.n, args.seed)
     trials = args.trials[0]
@@ -50,10 +51,7 @@ def worker(args) -> None:
         times["wall"] = time.perf_counter() - t
         runs.append(times)
         print(f"refill trials {trials} call {r}: " + ", ".join(f"{k} {v:.2f}" for k, v in times.items()), flush=True)
-    np.savez(args.out, **{k: np.asarray(v) for k, v in arrays.items()})
-    with open(args.out + ".json", "w") as fh:
-        json.dump(dict(runs=runs, backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-                       devices=len(jax.devices()), jax=jax.__version__), fh)
+    save_worker(args.out, arrays, runs=runs)
 
 
 def compare(off: dict, on: dict) -> dict:

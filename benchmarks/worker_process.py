@@ -25,3 +25,14 @@ def run_worker(script: str, args: list[str], out: str) -> tuple[dict, dict]:
         with np.load(out + ".npz") as data:
             arrays = {k: data[k] for k in data.files}
     return info, arrays
+
+
+def save_worker(out: str, arrays: dict, **info) -> None:
+    """In the worker: ``arrays`` to ``out.npz`` and ``info`` with the device it ran on to
+    ``out.json``, as :func:`run_worker` reads them back."""
+    import jax
+
+    np.savez(out, **{k: np.asarray(v) for k, v in arrays.items()})
+    with open(out + ".json", "w") as fh:
+        json.dump(dict(info, backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
+                       devices=len(jax.devices()), jax=jax.__version__), fh)

@@ -607,7 +607,7 @@ def _submit_later_stages(static: _Static, x0, starts, goals, z: jax.ShapeDtypeSt
     called with (host arrays of the same shapes and dtypes; ``z``: the guesses')."""
     config = static.config
     b = x0.shape[0]
-    width = _continuation_width(config, b, mesh_size(static.mesh))
+    width = _slot_width(static, b)  # the slots' and the continuation's calls
     lane_z = np.zeros((1,) + tuple(z.shape[1:]), z.dtype)
     d = None if dur is None else np.zeros(width, np.float64)
 
