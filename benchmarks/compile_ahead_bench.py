@@ -50,7 +50,7 @@ def worker(args) -> None:
     pairs = random_pairs("planar2", args.n, args.seed)
     refill = {"on": True, "off": False, "auto": "auto"}[args.refill]
     cfg = fs.SingleShooting(steps=args.steps, collocation="never", refill=refill, compile_ahead=args.ahead == "on",
-                            shoot_group=None if args.vmap else "auto")
+                            shoot_group=None if args.vmap else "auto", rk4_kernel=args.kernel == "on")
     runs = []
     for r in range(args.repeats):
         before = dict(backend_s)
@@ -74,6 +74,7 @@ def main() -> None:
     ap.add_argument("--tag", default=None)
     ap.add_argument("--worker", action="store_true")
     ap.add_argument("--ahead", choices=("on", "off"))
+    ap.add_argument("--kernel", choices=("on", "off"), default="off", help="SingleShooting.rk4_kernel (the worker's)")
     ap.add_argument("--out")
     args = ap.parse_args()
     if args.worker:

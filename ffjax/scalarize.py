@@ -521,6 +521,41 @@ def scalarize(fun: Callable, max_operations: int = MAX_OPERATIONS) -> Callable:
     return scalarized
 
 
+def elements(fun: Callable, *avals, max_operations: int = MAX_OPERATIONS) -> Callable | None:
+    """``fun``'s scalar program as a function of the scalar elements of its array
+    arguments (shapes ``avals``, in order, each flattened in C order) to the flat scalar
+    elements of its outputs (a tuple of scalars of the outputs' dtype); None where it does
+    not scalarize or is longer than ``max_operations``.  Under ``vmap`` every operation is
+    elementwise on lane vectors, with no slicing or stacking of arrays: the form a kernel
+    of lanes (:mod:`ffjax.rk4_kernel`) evaluates."""
+    closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*avals)
+    if any(isinstance(c, _Tracer) for c in closed.consts):
+        raise ValueError("scalarize: the function closes over traced values; pass them as arguments")
+    consts = [_objects(c) for c in closed.consts]
+    sizes = [int(np.prod(a.shape)) for a in avals]
+    out_avals = jax.tree.leaves(out_shape)
+
+    def program(*scalars):
+        args, k = [], 0
+        for a, size in zip(avals, sizes):
+            obj = np.empty(size, object)
+            for j in range(size):
+                obj[j] = scalars[k + j]
+            args.append(obj.reshape(a.shape))
+            k += size
+        outs = _eval(closed.jaxpr, consts, args)
+        return tuple(jnp.asarray(x, o.dtype) if _is_const(x) else x.astype(o.dtype)
+                     for obj, o in zip(outs, out_avals) for x in obj.reshape(-1))
+
+    try:
+        count = len(jax.make_jaxpr(program)(*[jax.ShapeDtypeStruct((), a.dtype) for a, s in zip(avals, sizes)
+                                              for _ in range(s)]).jaxpr.eqns)
+    except NotImplementedError as err:
+        warnings.warn(f"{err}; {getattr(fun, '__name__', fun)!r} has no scalar program", stacklevel=2)
+        return None
+    return program if count <= max_operations else None
+
+
 def fold(fun: Callable, value) -> Callable:
     """``(*args) -> fun(value, *args)``, scalarized with the pytree ``value`` folded in as
     constants when it is concrete (one system for a whole batch), or the plain partial

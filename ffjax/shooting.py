@@ -25,7 +25,8 @@ import logging
 import jax
 import jax.numpy as jnp
 
-from ffjax import ocp
+from ffjax import ocp, rk4_kernel
+from ffjax.constant import Constant
 from ffjax.integrate import rk4
 
 log = logging.getLogger(__name__)
@@ -49,16 +50,32 @@ def split_unknowns(problem: ocp.Problem, z: Array) -> tuple[Array, Array]:
     return z[:nx], z[nx:]
 
 
-def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool = False):
-    """Integrate ``y = [x, lam]`` over ``[0, tf]`` from ``[x0, lam0]`` with RK4."""
+def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool = False, kernel: bool | str = False):
+    """Integrate ``y = [x, lam]`` over ``[0, tf]`` from ``[x0, lam0]`` with RK4.
+
+    ``kernel`` (the end state only): True runs the lanes of a ``vmap`` of this in one
+    Pallas kernel (:mod:`ffjax.rk4_kernel`; no derivative rules), ``"interpret"`` the
+    same in Pallas's interpreter (a check on a CPU); where the right-hand side does not
+    scalarize (a batch of systems, a program over the limit) the ``lax.scan`` RK4 runs."""
     y0 = jnp.concatenate([problem.x0, lam0])
+    if kernel and not save:
+        program = _lane_program(problem, y0)
+        if program is not None:
+            return rk4_kernel.rk4_final(program, y0, 0.0, problem.duration, steps, interpret=kernel == "interpret")
     return rk4(ocp.extremal_rhs_function(problem), y0, 0.0, problem.duration, steps, save=save)
 
 
-def shooting_residual(problem: ocp.Problem, z: Array, steps: int) -> Array:
+def _lane_program(problem: ocp.Problem, y0: Array):
+    free = ocp.lane_free(problem)
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(free)):
+        return None
+    return rk4_kernel.lane_program(ocp.extremal_rhs, Constant(free), y0.shape[0], jnp.dtype(y0.dtype).name)
+
+
+def shooting_residual(problem: ocp.Problem, z: Array, steps: int, kernel: bool | str = False) -> Array:
     """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu]`` for the unknowns ``z = [lam0, nu]``."""
     lam0, nu = split_unknowns(problem, z)
-    return terminal_residual(problem, integrate_extremal(problem, lam0, steps), nu)
+    return terminal_residual(problem, integrate_extremal(problem, lam0, steps, kernel=kernel), nu)
 
 
 def terminal_residual(problem: ocp.Problem, y_f: Array, nu: Array) -> Array:
@@ -68,18 +85,20 @@ def terminal_residual(problem: ocp.Problem, y_f: Array, nu: Array) -> Array:
     return jnp.concatenate([ocp.terminal_function(problem, x_f), lam_f - ocp.transversality(problem, x_f, nu)])
 
 
-def flow_and_sensitivity(problem: ocp.Problem, lam0: Array, steps: int, difference: bool | str) -> tuple[Array, Array]:
+def flow_and_sensitivity(problem: ocp.Problem, lam0: Array, steps: int, difference: bool | str,
+                         kernel: bool | str = False) -> tuple[Array, Array]:
     """``y(tf)`` and ``d y(tf) / d lam0``: forward-mode autodiff (exact, ``difference``
     False), or forward (True) or central (``"central"``) differences computed as one
-    vmapped integration of ``2 n_q + 1`` (``4 n_q + 1``) lanes (:func:`difference_jacobian`)."""
+    vmapped integration of ``2 n_q + 1`` (``4 n_q + 1``) lanes (:func:`difference_jacobian`;
+    with ``kernel``, in the integration kernel: :func:`integrate_extremal`)."""
     central = check_difference_mode(difference)
-    flow = lambda l0: integrate_extremal(problem, l0, steps)  # noqa: E731
     if not difference:
-        return value_and_jacobian(flow, lam0)
-    return difference_jacobian(flow, lam0, central)
+        return value_and_jacobian(lambda l0: integrate_extremal(problem, l0, steps), lam0)
+    return difference_jacobian(lambda l0: integrate_extremal(problem, l0, steps, kernel=kernel), lam0, central)
 
 
-def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference: bool | str = False) -> tuple[Array, Array]:
+def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference: bool | str = False,
+                          kernel: bool | str = False) -> tuple[Array, Array]:
     """The shooting residual and its dense Jacobian.
 
     Only ``lam0`` is propagated through the integration (2 n_q directions, vectorized);
@@ -88,7 +107,7 @@ def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference
     always exact; the Jacobian only steers the Newton steps."""
     nx = problem.n_state
     lam0, nu = split_unknowns(problem, z)
-    y_f, dy = flow_and_sensitivity(problem, lam0, steps, difference)
+    y_f, dy = flow_and_sensitivity(problem, lam0, steps, difference, kernel)
     x_f, lam_f = y_f[:nx], y_f[nx:]
     dx, dlam = dy[:nx], dy[nx:]
     psi, dpsi_dx = value_and_jacobian(lambda xx: ocp.terminal_function(problem, xx), x_f)
@@ -456,21 +475,26 @@ def newton_krylov(fun, z0: Array, solver: NewtonKrylov) -> RootResult:
 
 
 def shooting_trials(problem: ocp.Problem, z0: Array, fresh: Array, state: dict, stop_at: Array, steps: int,
-                    solver: LevenbergMarquardt) -> tuple[dict, Array, RootResult]:
+                    solver: LevenbergMarquardt, kernel: bool | str = False) -> tuple[dict, Array, RootResult]:
     """:func:`solve_shooting` (Levenberg-Marquardt) in pieces: from ``z0`` where ``fresh``,
     else on from ``state``, until the solve stops or has made ``stop_at`` trials in all.
     Returns the state, whether the solve has stopped for good, and its result so far."""
-    fun = lambda z: shooting_residual(problem, z, steps)  # noqa: E731
+    kernel = kernel if jacobian_mode(solver) else False  # the kernel has no forward mode
+    fun = lambda z: shooting_residual(problem, z, steps, kernel)  # noqa: E731
     start = levenberg_marquardt_start(fun, z0, solver)
     state = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), start, state)
     state = levenberg_marquardt_trials(fun, state, solver, stop_at,
-                                       lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver)))
+                                       lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver), kernel))
     return state, levenberg_marquardt_finished(state, solver), levenberg_marquardt_result(state, solver)
 
 
-def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=LevenbergMarquardt()) -> RootResult:
-    """Single shooting from the guess ``z0 = [lam0, nu]`` with ``steps`` RK4 steps."""
-    fun = lambda z: shooting_residual(problem, z, steps)  # noqa: E731
+def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=LevenbergMarquardt(),
+                   kernel: bool | str = False) -> RootResult:
+    """Single shooting from the guess ``z0 = [lam0, nu]`` with ``steps`` RK4 steps
+    (``kernel``: the integrations of Levenberg-Marquardt with a difference Jacobian in the
+    kernel of :mod:`ffjax.rk4_kernel`, :func:`integrate_extremal`)."""
     if isinstance(solver, NewtonKrylov):
-        return newton_krylov(fun, z0, solver)
-    return levenberg_marquardt(fun, z0, solver, lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver)))
+        return newton_krylov(lambda z: shooting_residual(problem, z, steps), z0, solver)
+    kernel = kernel if jacobian_mode(solver) else False
+    return levenberg_marquardt(lambda z: shooting_residual(problem, z, steps, kernel), z0, solver,
+                               lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver), kernel))

@@ -149,6 +149,12 @@ class SingleShooting:
     # call 69.8 s instead of 119.3 s, every pair on the same path.  Read on the host alone:
     # not in the jit key.
     compile_ahead: bool | str = dataclasses.field(default="auto", compare=False)
+    # The root finders' integrations (the fast path's and the continuation's; forward
+    # differences) in one Pallas kernel per vmapped call, each lane's RK4 in registers
+    # (``ffjax.rk4_kernel``), instead of ``lax.scan`` over the vmapped right-hand side.
+    # True, False, "auto" (on a GPU) or "interpret" (Pallas's interpreter: a check on a
+    # CPU, slow).  The same arithmetic: the same results to rounding.
+    rk4_kernel: bool | str = False
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
     # Which pairs go through direct collocation and graded multiple shooting
@@ -169,6 +175,8 @@ class SingleShooting:
         for name in ("refill", "compile_ahead"):
             if getattr(self, name) not in (True, False, "auto"):
                 raise ValueError(f"SingleShooting.{name} must be True, False or 'auto', got {getattr(self, name)!r}")
+        if self.rk4_kernel not in (True, False, "auto", "interpret"):
+            raise ValueError(f"SingleShooting.rk4_kernel must be True, False, 'auto' or 'interpret', got {self.rk4_kernel!r}")
         trials = self.refill_trials
         if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
             raise ValueError(f"SingleShooting.refill_trials must be an integer >= 1, got {trials!r}")
@@ -350,7 +358,8 @@ def _shoot(x0: Array, goals: Array, z0: Array, static: _Static, goal_velocities:
     config = static.config
 
     def one(x, g, z, gv, duration):
-        return shooting.solve_shooting(static.problem(x, g, gv, duration), z, config.steps, config.root)
+        return shooting.solve_shooting(static.problem(x, g, gv, duration), z, config.steps, config.root,
+                                       _kernel(config))
 
     return over_devices(static.mesh, lambda *a: _in_groups(one, config.shoot_group, *a), x0, goals, z0,
                         goal_velocities, durations)
@@ -961,11 +970,18 @@ def _advance(x0: Array, goals: Array, z0: Array, fresh: Array, state: dict, stop
 
     def one(x, g, z, f, s, stop, d):
         state, finished, root = shooting.shooting_trials(static.problem(x, g, None, d), z, f, s, stop, config.steps,
-                                                         config.root)
+                                                         config.root, _kernel(config))
         return state, finished, root.z, root.residual, root.result, root.iterations
 
     return over_devices(static.mesh, lambda *a: _in_groups(one, config.shoot_group, *a), x0, goals, z0, fresh, state,
                         stop_at, durations)
+
+
+def _kernel(config: SingleShooting) -> bool | str:
+    """The ``kernel`` argument of the shooting functions for ``config.rk4_kernel``."""
+    if config.rk4_kernel == "auto":
+        return jax.default_backend() == "gpu"
+    return config.rk4_kernel
 
 
 def _lane_state(static: _Static, z: np.ndarray) -> dict:
