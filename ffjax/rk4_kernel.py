@@ -81,6 +81,8 @@ def integrate_lanes(program: Callable, y0: Array, t0: Array, t1: Array, steps: i
     """``y(t1)`` of every lane (rows of ``y0``, shape ``(lanes, n)``; ``t0``, ``t1`` of shape
     ``(lanes,)``) by one kernel over blocks of :data:`BLOCK` lanes (the last padded)."""
     lanes, n = y0.shape
+    if lanes == 0:
+        return y0
     width = -(-lanes // BLOCK) * BLOCK
     pad = width - lanes
     ys = jnp.pad(y0.T, ((0, 0), (0, pad)), mode="edge")
