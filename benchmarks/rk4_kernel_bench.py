@@ -84,7 +84,7 @@ def integration_rows(widths, steps: int) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--widths", type=int, nargs="+", default=[1024, 16384, 131072])
+    ap.add_argument("--widths", type=int, nargs="*", default=[1024, 16384, 131072])
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--n", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=2)
