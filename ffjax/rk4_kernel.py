@@ -25,8 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as pl_triton
 
 from ffjax import scalarize
 from ffjax.constant import Constant
@@ -80,6 +78,9 @@ def _kernel(y_ref, t_ref, out_ref, *, program: Callable, n: int, steps: int):
 def integrate_lanes(program: Callable, y0: Array, t0: Array, t1: Array, steps: int, interpret: bool = False) -> Array:
     """``y(t1)`` of every lane (rows of ``y0``, shape ``(lanes, n)``; ``t0``, ``t1`` of shape
     ``(lanes,)``) by one kernel over blocks of :data:`BLOCK` lanes (the last padded)."""
+    from jax.experimental import pallas as pl  # here: ffjax imports without Pallas
+    from jax.experimental.pallas import triton as pl_triton
+
     lanes, n = y0.shape
     if lanes == 0:
         return y0
