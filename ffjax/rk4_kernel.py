@@ -113,9 +113,9 @@ def _lanes_function(program: Callable, steps: int, interpret: bool) -> Callable:
     @lanes.def_vmap
     def _(axis_size, in_batched, y0, t0, t1):
         y0, t0, t1 = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip((y0, t0, t1), in_batched))
-        l = y0.shape[1]
-        out = lanes(y0.reshape((axis_size * l,) + y0.shape[2:]), t0.reshape(-1), t1.reshape(-1))
-        return out.reshape((axis_size, l) + out.shape[1:]), True
+        inner = y0.shape[1]
+        out = lanes(y0.reshape((axis_size * inner,) + y0.shape[2:]), t0.reshape(-1), t1.reshape(-1))
+        return out.reshape((axis_size, inner) + out.shape[1:]), True
 
     return lanes
 

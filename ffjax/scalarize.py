@@ -475,6 +475,15 @@ def _join(obj: np.ndarray, aval) -> jax.Array:
 MAX_OPERATIONS = 30_000
 
 
+def _traced(fun: Callable, avals):
+    """``fun``'s closed jaxpr at ``avals``, its output shapes and its constants as object
+    arrays of Python scalars (:func:`_eval`'s form)."""
+    closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*avals)
+    if any(isinstance(c, _Tracer) for c in closed.consts):
+        raise ValueError("scalarize: the function closes over traced values; pass them as arguments")
+    return closed, out_shape, [_objects(c) for c in closed.consts]
+
+
 def scalarize(fun: Callable, max_operations: int = MAX_OPERATIONS) -> Callable:
     """``fun`` re-expressed as scalar operations (see the module docstring).
 
@@ -487,10 +496,7 @@ def scalarize(fun: Callable, max_operations: int = MAX_OPERATIONS) -> Callable:
     cache: dict = {}
 
     def build(tree, avals):
-        closed, out_shape = jax.make_jaxpr(lambda *xs: fun(*jax.tree.unflatten(tree, xs)), return_shape=True)(*avals)
-        if any(isinstance(c, _Tracer) for c in closed.consts):
-            raise ValueError("scalarize: the function closes over traced values; pass them as arguments")
-        consts = [_objects(c) for c in closed.consts]
+        closed, out_shape, consts = _traced(lambda *xs: fun(*jax.tree.unflatten(tree, xs)), avals)
 
         def program(*xs):
             outs = _eval(closed.jaxpr, consts, [_split_leaf(x) for x in xs])
@@ -528,10 +534,7 @@ def elements(fun: Callable, *avals, max_operations: int = MAX_OPERATIONS) -> Cal
     not scalarize or is longer than ``max_operations``.  Under ``vmap`` every operation is
     elementwise on lane vectors, with no slicing or stacking of arrays: the form a kernel
     of lanes (:mod:`ffjax.rk4_kernel`) evaluates."""
-    closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*avals)
-    if any(isinstance(c, _Tracer) for c in closed.consts):
-        raise ValueError("scalarize: the function closes over traced values; pass them as arguments")
-    consts = [_objects(c) for c in closed.consts]
+    closed, out_shape, consts = _traced(fun, avals)
     sizes = [int(np.prod(a.shape)) for a in avals]
     out_avals = jax.tree.leaves(out_shape)
 
