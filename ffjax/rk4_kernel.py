@@ -23,7 +23,6 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from ffjax import scalarize
@@ -101,6 +100,11 @@ def integrate_lanes(program: Callable, y0: Array, t0: Array, t1: Array, steps: i
     return out[:, :lanes].T
 
 
+def _batched(axis_size: int, in_batched, *args) -> list:
+    """A vmap rule's arguments, each with the new leading axis (broadcast where it had none)."""
+    return [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(args, in_batched)]
+
+
 @functools.lru_cache(maxsize=32)
 def _lanes_function(program: Callable, steps: int, interpret: bool) -> Callable:
     """``(y0 (L, n), t0 (L,), t1 (L,)) -> y(t1) (L, n)``, whose ``vmap`` folds the new axis
@@ -112,7 +116,7 @@ def _lanes_function(program: Callable, steps: int, interpret: bool) -> Callable:
 
     @lanes.def_vmap
     def _(axis_size, in_batched, y0, t0, t1):
-        y0, t0, t1 = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip((y0, t0, t1), in_batched))
+        y0, t0, t1 = _batched(axis_size, in_batched, y0, t0, t1)
         inner = y0.shape[1]
         out = lanes(y0.reshape((axis_size * inner,) + y0.shape[2:]), t0.reshape(-1), t1.reshape(-1))
         return out.reshape((axis_size, inner) + out.shape[1:]), True
@@ -130,7 +134,7 @@ def _one_lane_function(program: Callable, steps: int, interpret: bool) -> Callab
 
     @one.def_vmap
     def _(axis_size, in_batched, y0, t0, t1):
-        y0, t0, t1 = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip((y0, t0, t1), in_batched))
+        y0, t0, t1 = _batched(axis_size, in_batched, y0, t0, t1)
         return lanes(y0, t0, t1), True
 
     return one
