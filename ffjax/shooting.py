@@ -1,7 +1,8 @@
 """Single shooting for the PMP boundary value problem, with Newton-type root finders.
 
 Unknowns ``z = [lam(t0), nu]`` (2 n_q + n_psi).  The residual integrates the state-costate
-system (eq 31) from ``[x0, lam(t0)]`` with fixed-step RK4 and returns
+system (eq 31) from ``[x0, lam(t0)]`` with a fixed-step Runge-Kutta method (``method``:
+RK4 by default, or the eighth-order ``"rk8"``, :mod:`ffjax.integrate`) and returns
 ``[psi(x(tf)), lam(tf) - (d psi/dx)^T nu]`` (square: 2 n_q + n_psi equations).
 
 Root finders (fields of small solver objects, one ``solve_shooting`` entry point):
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 
 from ffjax import ocp, rk4_kernel
 from ffjax.constant import Constant
-from ffjax.integrate import rk4
+from ffjax.integrate import integrate
 
 log = logging.getLogger(__name__)
 
@@ -50,19 +51,21 @@ def split_unknowns(problem: ocp.Problem, z: Array) -> tuple[Array, Array]:
     return z[:nx], z[nx:]
 
 
-def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool = False, kernel: bool | str = False):
-    """Integrate ``y = [x, lam]`` over ``[0, tf]`` from ``[x0, lam0]`` with RK4.
+def integrate_extremal(problem: ocp.Problem, lam0: Array, steps: int, save: bool = False, kernel: bool | str = False,
+                       method: str = "rk4"):
+    """Integrate ``y = [x, lam]`` over ``[0, tf]`` from ``[x0, lam0]`` in ``steps`` steps of
+    ``method`` (``"rk4"``, ``"rk8"``: :func:`ffjax.integrate.integrate`).
 
-    ``kernel`` (the end state only): True runs the lanes of a ``vmap`` of this in one
+    ``kernel`` (RK4's end state only): True runs the lanes of a ``vmap`` of this in one
     Pallas kernel (:mod:`ffjax.rk4_kernel`; no derivative rules), ``"interpret"`` the
     same in Pallas's interpreter (a check on a CPU); where the right-hand side does not
     scalarize (a batch of systems, a program over the limit) the ``lax.scan`` RK4 runs."""
     y0 = jnp.concatenate([problem.x0, lam0])
-    if kernel and not save:
+    if kernel and not save and method == "rk4":
         program = _lane_program(problem, y0)
         if program is not None:
             return rk4_kernel.rk4_final(program, y0, 0.0, problem.duration, steps, interpret=kernel == "interpret")
-    return rk4(ocp.extremal_rhs_function(problem), y0, 0.0, problem.duration, steps, save=save)
+    return integrate(method, ocp.extremal_rhs_function(problem), y0, 0.0, problem.duration, steps, save=save)
 
 
 def _lane_program(problem: ocp.Problem, y0: Array):
@@ -72,10 +75,11 @@ def _lane_program(problem: ocp.Problem, y0: Array):
     return rk4_kernel.lane_program(ocp.extremal_rhs, Constant(free), y0.shape[0], jnp.dtype(y0.dtype).name)
 
 
-def shooting_residual(problem: ocp.Problem, z: Array, steps: int, kernel: bool | str = False) -> Array:
+def shooting_residual(problem: ocp.Problem, z: Array, steps: int, kernel: bool | str = False,
+                      method: str = "rk4") -> Array:
     """``[psi(x(tf)); lam(tf) - (d psi/dx)^T nu]`` for the unknowns ``z = [lam0, nu]``."""
     lam0, nu = split_unknowns(problem, z)
-    return terminal_residual(problem, integrate_extremal(problem, lam0, steps, kernel=kernel), nu)
+    return terminal_residual(problem, integrate_extremal(problem, lam0, steps, kernel=kernel, method=method), nu)
 
 
 def terminal_residual(problem: ocp.Problem, y_f: Array, nu: Array) -> Array:
@@ -86,19 +90,20 @@ def terminal_residual(problem: ocp.Problem, y_f: Array, nu: Array) -> Array:
 
 
 def flow_and_sensitivity(problem: ocp.Problem, lam0: Array, steps: int, difference: bool | str,
-                         kernel: bool | str = False) -> tuple[Array, Array]:
+                         kernel: bool | str = False, method: str = "rk4") -> tuple[Array, Array]:
     """``y(tf)`` and ``d y(tf) / d lam0``: forward-mode autodiff (exact, ``difference``
     False), or forward (True) or central (``"central"``) differences computed as one
     vmapped integration of ``2 n_q + 1`` (``4 n_q + 1``) lanes (:func:`difference_jacobian`;
     with ``kernel``, in the integration kernel: :func:`integrate_extremal`)."""
     central = check_difference_mode(difference)
     if not difference:
-        return value_and_jacobian(lambda l0: integrate_extremal(problem, l0, steps), lam0)
-    return difference_jacobian(lambda l0: integrate_extremal(problem, l0, steps, kernel=kernel), lam0, central)
+        return value_and_jacobian(lambda l0: integrate_extremal(problem, l0, steps, method=method), lam0)
+    return difference_jacobian(lambda l0: integrate_extremal(problem, l0, steps, kernel=kernel, method=method), lam0,
+                               central)
 
 
 def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference: bool | str = False,
-                          kernel: bool | str = False) -> tuple[Array, Array]:
+                          kernel: bool | str = False, method: str = "rk4") -> tuple[Array, Array]:
     """The shooting residual and its dense Jacobian.
 
     Only ``lam0`` is propagated through the integration (2 n_q directions, vectorized);
@@ -107,7 +112,7 @@ def residual_and_jacobian(problem: ocp.Problem, z: Array, steps: int, difference
     always exact; the Jacobian only steers the Newton steps."""
     nx = problem.n_state
     lam0, nu = split_unknowns(problem, z)
-    y_f, dy = flow_and_sensitivity(problem, lam0, steps, difference, kernel)
+    y_f, dy = flow_and_sensitivity(problem, lam0, steps, difference, kernel, method)
     x_f, lam_f = y_f[:nx], y_f[nx:]
     dx, dlam = dy[:nx], dy[nx:]
     psi, dpsi_dx = value_and_jacobian(lambda xx: ocp.terminal_function(problem, xx), x_f)
@@ -475,26 +480,29 @@ def newton_krylov(fun, z0: Array, solver: NewtonKrylov) -> RootResult:
 
 
 def shooting_trials(problem: ocp.Problem, z0: Array, fresh: Array, state: dict, stop_at: Array, steps: int,
-                    solver: LevenbergMarquardt, kernel: bool | str = False) -> tuple[dict, Array, RootResult]:
+                    solver: LevenbergMarquardt, kernel: bool | str = False,
+                    method: str = "rk4") -> tuple[dict, Array, RootResult]:
     """:func:`solve_shooting` (Levenberg-Marquardt) in pieces: from ``z0`` where ``fresh``,
     else on from ``state``, until the solve stops or has made ``stop_at`` trials in all.
     Returns the state, whether the solve has stopped for good, and its result so far."""
     kernel = kernel if jacobian_mode(solver) else False  # the kernel has no forward mode
-    fun = lambda z: shooting_residual(problem, z, steps, kernel)  # noqa: E731
+    fun = lambda z: shooting_residual(problem, z, steps, kernel, method)  # noqa: E731
     start = levenberg_marquardt_start(fun, z0, solver)
     state = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), start, state)
     state = levenberg_marquardt_trials(fun, state, solver, stop_at,
-                                       lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver), kernel))
+                                       lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver), kernel,
+                                                                       method))
     return state, levenberg_marquardt_finished(state, solver), levenberg_marquardt_result(state, solver)
 
 
 def solve_shooting(problem: ocp.Problem, z0: Array, steps: int, solver=LevenbergMarquardt(),
-                   kernel: bool | str = False) -> RootResult:
-    """Single shooting from the guess ``z0 = [lam0, nu]`` with ``steps`` RK4 steps
+                   kernel: bool | str = False, method: str = "rk4") -> RootResult:
+    """Single shooting from the guess ``z0 = [lam0, nu]`` with ``steps`` steps of ``method``
     (``kernel``: the integrations of Levenberg-Marquardt with a difference Jacobian in the
     kernel of :mod:`ffjax.rk4_kernel`, :func:`integrate_extremal`)."""
     if isinstance(solver, NewtonKrylov):
-        return newton_krylov(lambda z: shooting_residual(problem, z, steps), z0, solver)
+        return newton_krylov(lambda z: shooting_residual(problem, z, steps, method=method), z0, solver)
     kernel = kernel if jacobian_mode(solver) else False
-    return levenberg_marquardt(lambda z: shooting_residual(problem, z, steps, kernel), z0, solver,
-                               lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver), kernel))
+    return levenberg_marquardt(lambda z: shooting_residual(problem, z, steps, kernel, method), z0, solver,
+                               lambda z: residual_and_jacobian(problem, z, steps, jacobian_mode(solver), kernel,
+                                                               method))

@@ -59,7 +59,7 @@ from ffjax.constant import Constant
 from ffjax.devices import mesh_size, over_devices, pairs_mesh, spread
 from ffjax.guess import linear_adjoint_guess
 from ffjax.ik import initial_state, inverse_kinematics
-from ffjax.integrate import rk4
+from ffjax.integrate import METHODS, rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
 from ffjax.reference import default_ramp, straight_line
 from ffjax.slots import idle_slots, run_in_slots
@@ -155,6 +155,13 @@ class SingleShooting:
     # True, False, "auto" (on a GPU) or "interpret" (Pallas's interpreter: a check on a
     # CPU, slow).  The same arithmetic: the same results to rounding.
     rk4_kernel: bool | str = False
+    # The root finders' integration of the extremal (single shooting: the fast path, the
+    # continuation, the neighbour rounds): "rk4", or "rk8", the eighth-order formula of
+    # DOP853 with a fixed step (``ffjax.integrate``), in ``shooting_steps`` steps (None:
+    # ``steps``).  The solution is the root of that discrete residual; the record (cost,
+    # trajectory, open-loop replay check) and multiple shooting keep RK4 at ``steps``.
+    shooting_method: str = "rk4"
+    shooting_steps: int | None = None
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
     # Which pairs go through direct collocation and graded multiple shooting
@@ -177,6 +184,11 @@ class SingleShooting:
                 raise ValueError(f"SingleShooting.{name} must be True, False or 'auto', got {getattr(self, name)!r}")
         if self.rk4_kernel not in (True, False, "auto", "interpret"):
             raise ValueError(f"SingleShooting.rk4_kernel must be True, False, 'auto' or 'interpret', got {self.rk4_kernel!r}")
+        if self.shooting_method not in METHODS:
+            raise ValueError(f"SingleShooting.shooting_method must be one of {sorted(METHODS)}, got {self.shooting_method!r}")
+        n = self.shooting_steps
+        if not (n is None or (isinstance(n, int) and not isinstance(n, bool) and n >= 1)):
+            raise ValueError(f"SingleShooting.shooting_steps must be an integer >= 1 or None, got {n!r}")
         trials = self.refill_trials
         if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
             raise ValueError(f"SingleShooting.refill_trials must be an integer >= 1, got {trials!r}")
@@ -358,8 +370,8 @@ def _shoot(x0: Array, goals: Array, z0: Array, static: _Static, goal_velocities:
     config = static.config
 
     def one(x, g, z, gv, duration):
-        return shooting.solve_shooting(static.problem(x, g, gv, duration), z, config.steps, config.root,
-                                       _kernel(config))
+        return shooting.solve_shooting(static.problem(x, g, gv, duration), z, shooting_steps(config), config.root,
+                                       _kernel(config), config.shooting_method)
 
     return over_devices(static.mesh, lambda *a: _in_groups(one, config.shoot_group, *a), x0, goals, z0,
                         goal_velocities, durations)
@@ -969,12 +981,18 @@ def _advance(x0: Array, goals: Array, z0: Array, fresh: Array, state: dict, stop
     config = static.config
 
     def one(x, g, z, f, s, stop, d):
-        state, finished, root = shooting.shooting_trials(static.problem(x, g, None, d), z, f, s, stop, config.steps,
-                                                         config.root, _kernel(config))
+        state, finished, root = shooting.shooting_trials(static.problem(x, g, None, d), z, f, s, stop,
+                                                         shooting_steps(config), config.root, _kernel(config),
+                                                         config.shooting_method)
         return state, finished, root.z, root.residual, root.result, root.iterations
 
     return over_devices(static.mesh, lambda *a: _in_groups(one, config.shoot_group, *a), x0, goals, z0, fresh, state,
                         stop_at, durations)
+
+
+def shooting_steps(config: SingleShooting) -> int:
+    """The steps of the root finders' integration (``config.shooting_method``)."""
+    return config.steps if config.shooting_steps is None else config.shooting_steps
 
 
 def _kernel(config: SingleShooting) -> bool | str:
