@@ -4,15 +4,15 @@
     PYTHONPATH=. .venv/bin/python benchmarks/shooting_method_bench.py [--pairs 64] [--seed 1]
         [--rk8-steps 10 15 20 30] [--solve-steps 20] [--tag TAG]
 
-1. Accuracy.  The pairs are solved with the default integration (RK4, 200 steps; fast path
-   and continuation, without the collocation stage).  At every converged pair's ``lam0``
+1. Accuracy.  The pairs are solved with RK4 at 200 steps (fast path and continuation,
+   without the collocation stage).  At every converged pair's ``lam0``
    the end state ``[x(tf), lam(tf)]`` of RK4 at 200 steps and of rk8 at each of
    ``--rk8-steps`` is compared with rk8 at 800 steps (itself checked against 400): the
    largest error over the state and costate, relative to ``max(|y|, 1)``, per pair; and
    how many pairs' rk8 error exceeds RK4's.
 2. Speed and agreement.  The same pairs solved with ``shooting_method="rk8"`` at
    ``--solve-steps`` (two calls: the first with its compilation, the second compiled),
-   against the default measured in the same process: converged pairs, pairs lost and
+   against RK4 measured in the same process: converged pairs, pairs lost and
    gained, iterations, the largest relative cost difference on the pairs both converge.
 
 Results: benchmarks/results/shooting_method_bench[_TAG]_<platform>.json.
@@ -47,7 +47,7 @@ from ffjax.system import planar2  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_file  # noqa: E402
 
-BASE = fs.SingleShooting(collocation="spatial")  # fast path and continuation, no stage
+BASE = fs.SingleShooting(collocation="spatial", shooting_method="rk4")  # fast path and continuation, no stage
 DURATION = 4.0
 
 

@@ -114,6 +114,15 @@ def _enable_x64():
     jax.config.update("jax_enable_x64", True)
 
 
+def _shooting_args(p: argparse.ArgumentParser) -> None:
+    """The root finders' integration of the extremal (``SingleShooting.shooting_method``)."""
+    p.add_argument("--shooting", choices=("rk8", "rk4"), default="rk8",
+                   help="the root finders' integration: rk8 (DOP853's eighth-order formula, fixed steps) or rk4; the "
+                        "record (cost, trajectory) is RK4 at --steps either way")
+    p.add_argument("--shooting-steps", type=int, default=None,
+                   help="its steps (default: ceil(steps / 8) for rk8, steps for rk4)")
+
+
 def _common(p: argparse.ArgumentParser, pair: bool = True, free_time: bool = False) -> None:
     p.add_argument("--system", required=True, help="preset name: planar2 or lemur4")
     if pair:
@@ -147,7 +156,7 @@ def cmd_solve(args) -> int:
 
     system = preset(args.system)
     args.steps = args.steps or fs.default_steps(system)
-    config = fs.SingleShooting(steps=args.steps)
+    config = fs.SingleShooting(steps=args.steps, shooting_method=args.shooting, shooting_steps=args.shooting_steps)
     cost = BUILTIN[args.cost]
     t = time.perf_counter()
     if args.time == "free":
@@ -165,7 +174,8 @@ def cmd_solve(args) -> int:
             raise ValueError(f"{'--time-weight' if args.time_weight is not None else '--goal-time'} goes with --time free")
         sol = fs.solve(system, args.start, args.goal, args.time, solver=config, cost=cost, goal_velocity=args.goal_velocity)
     rec = sol.to_dicts()[0]
-    out = dict(system=system.name, start=list(args.start), goal=list(args.goal), **rec, cost=args.cost, steps=args.steps)
+    out = dict(system=system.name, start=list(args.start), goal=list(args.goal), **rec, cost=args.cost, steps=args.steps,
+               shooting=config.shooting_method, shooting_steps=fs.shooting_steps(config))
     if args.time == "free":
         out.update(time_free=True, time_weight=args.time_weight,
                    total_objective=None if rec["objective"] is None else rec["objective"] + args.time_weight * rec["time"])
@@ -215,7 +225,7 @@ def cmd_study(args) -> int:
     summary = run_study(system_name=args.system, n=args.n, seed=args.seed, pairs_file=args.pairs, duration=args.time,
                         out=args.out, chunk=args.chunk, resume=args.resume, quiet=args.quiet, steps=args.steps,
                         robust=not args.no_robust, fallback=not args.no_fallback, neighbours=not args.no_neighbours,
-                        part=part)
+                        part=part, shooting_method=args.shooting, shooting_steps=args.shooting_steps)
     print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
@@ -282,6 +292,7 @@ def main(argv=None) -> int:
     p.add_argument("--goal-time", type=float, default=None,
                    help="free time with --goal-velocity: when the grasp point is at --goal (s; default --time-guess)")
     p.add_argument("--steps", type=int, default=None, help="RK4 steps of the extremal (default 200 planar, 400 spatial)")
+    _shooting_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
 
@@ -293,6 +304,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--chunk", type=int, default=32, help="pairs per vmapped chunk")
     p.add_argument("--steps", type=int, default=None, help="RK4 steps (default 200 planar, 400 spatial)")
+    _shooting_args(p)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-robust", action="store_true",

@@ -66,7 +66,7 @@ def _conditions(x0: Array, goals: Array, z: Array, durations: Array, static: fs.
         if target is not None:
             g, gv = target_state(target, tf)
         p = static.problem(x, g, gv, duration=tf)
-        y_f = shooting.integrate_extremal(p, zz[: p.n_state], config.steps)
+        y_f = shooting.integrate_extremal(p, zz[: p.n_state], fs.shooting_steps(config), method=config.shooting_method)
         return end_conditions(p, y_f, zz[p.n_state :], tf, time_weight, target)
 
     return fs._over_batch(one, x0, goals, z, durations, targets)

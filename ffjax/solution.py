@@ -82,7 +82,8 @@ def default_steps(system: System) -> int:
 
 @dataclasses.dataclass(frozen=True)
 class SingleShooting:
-    """Options of the solve.  ``steps``: RK4 steps of the extremal over ``[0, tf]``."""
+    """Options of the solve.  ``steps``: RK4 steps of the extremal over ``[0, tf]`` (the
+    record, multiple shooting; the root finders' integration: ``shooting_method``)."""
 
     steps: int = 200
     root: shooting.LevenbergMarquardt | shooting.NewtonKrylov = shooting.LevenbergMarquardt()
@@ -156,11 +157,18 @@ class SingleShooting:
     # CPU, slow).  The same arithmetic: the same results to rounding.
     rk4_kernel: bool | str = False
     # The root finders' integration of the extremal (single shooting: the fast path, the
-    # continuation, the neighbour rounds): "rk4", or "rk8", the eighth-order formula of
-    # DOP853 with a fixed step (``ffjax.integrate``), in ``shooting_steps`` steps (None:
-    # ``steps``).  The solution is the root of that discrete residual; the record (cost,
+    # continuation, the neighbour rounds, the other costs' and the moving target's stages):
+    # "rk8", the eighth-order formula of DOP853 with a fixed step (``ffjax.integrate``), or
+    # "rk4", in ``shooting_steps`` steps (None: ``ceil(steps / 8)`` for rk8, ``steps`` for
+    # rk4).  The solution is the root of that discrete residual; the record (cost,
     # trajectory, open-loop replay check) and multiple shooting keep RK4 at ``steps``.
-    shooting_method: str = "rk4"
+    # Measured (``benchmarks/shooting_method_bench.py``, 64 planar2 study pairs, 2-core
+    # CPU): at the 54 converged pairs' roots the end state of rk8 at 20 steps (240
+    # right-hand sides) is within 9.5e-8 of the step-refined one, RK4 at 200 steps (800)
+    # within 5.8e-7, and rk8's error is below RK4's at every pair; solved with rk8 at 20
+    # steps the same 54 pairs converge in the same 2,018 iterations, costs within 1.5e-7
+    # relative of RK4's, in 0.37 of RK4's compiled time.
+    shooting_method: str = "rk8"
     shooting_steps: int | None = None
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)
@@ -186,6 +194,9 @@ class SingleShooting:
             raise ValueError(f"SingleShooting.rk4_kernel must be True, False, 'auto' or 'interpret', got {self.rk4_kernel!r}")
         if self.shooting_method not in METHODS:
             raise ValueError(f"SingleShooting.shooting_method must be one of {sorted(METHODS)}, got {self.shooting_method!r}")
+        if self.rk4_kernel in (True, "interpret") and self.shooting_method != "rk4":
+            raise ValueError(f"SingleShooting.rk4_kernel={self.rk4_kernel!r} integrates RK4: it needs "
+                             f"shooting_method='rk4', got {self.shooting_method!r}")
         n = self.shooting_steps
         if not (n is None or (isinstance(n, int) and not isinstance(n, bool) and n >= 1)):
             raise ValueError(f"SingleShooting.shooting_steps must be an integer >= 1 or None, got {n!r}")
@@ -992,13 +1003,15 @@ def _advance(x0: Array, goals: Array, z0: Array, fresh: Array, state: dict, stop
 
 def shooting_steps(config: SingleShooting) -> int:
     """The steps of the root finders' integration (``config.shooting_method``)."""
-    return config.steps if config.shooting_steps is None else config.shooting_steps
+    if config.shooting_steps is not None:
+        return config.shooting_steps
+    return -(-config.steps // 8) if config.shooting_method == "rk8" else config.steps
 
 
 def _kernel(config: SingleShooting) -> bool | str:
     """The ``kernel`` argument of the shooting functions for ``config.rk4_kernel``."""
     if config.rk4_kernel == "auto":
-        return jax.default_backend() == "gpu"
+        return jax.default_backend() == "gpu" and config.shooting_method == "rk4"
     return config.rk4_kernel
 
 

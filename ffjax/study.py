@@ -192,7 +192,8 @@ def _drop_partial_row(path: str) -> None:
 
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
               chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True,
-              fallback: bool = True, neighbours: bool = True, part: tuple[int, int] = (0, 1)) -> dict:
+              fallback: bool = True, neighbours: bool = True, part: tuple[int, int] = (0, 1),
+              shooting_method: str = "rk8", shooting_steps: int | None = None) -> dict:
     """The study of spec §5.  ``part = (p, P)``: this process is process ``p`` of ``P``
     (``ffjax study --distributed``): it solves the chunks ``c`` with ``c % P == p`` into
     ``results.part-p-of-P.csv``, and the process that finds every part complete writes
@@ -202,7 +203,8 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     the stage solves its pairs one after another, on planar2 a few seconds each after about
     5 min of compilation); ``neighbours = False`` (``--no-neighbours``): no robust-mode
     guesses from the chunk's solved pairs (``SingleShooting.neighbour_rounds``), so that
-    every pair's result is independent of its chunk."""
+    every pair's result is independent of its chunk.  ``shooting_method``, ``shooting_steps``:
+    the root finders' integration (``SingleShooting``; ``--shooting``, ``--shooting-steps``)."""
     system = preset(system_name)
     if (n is None) == (pairs_file is None):
         raise ValueError("give exactly one of --n (random pairs) or --pairs FILE")
@@ -212,12 +214,14 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
     chunk = max(1, min(chunk, len(pairs)))
     # Without the robust mode single shooting alone (a spatial system still starts from its
     # collocation stage): no continuation and no collocation retry of a failed pair.
-    config = fs.SingleShooting(steps=steps, robust=robust, collocation="fallback" if robust and fallback else "spatial")
+    config = fs.SingleShooting(steps=steps, robust=robust, collocation="fallback" if robust and fallback else "spatial",
+                               shooting_method=shooting_method, shooting_steps=shooting_steps)
     if not (robust and neighbours) or fs.collocates_every_pair(system, config):  # the rounds that run (a spatial
         config = dataclasses.replace(config, neighbour_rounds=0)  # system's pairs all start from the collocation)
     meta = dict(system=system_name, n=len(pairs), seed=seed if pairs_file is None else None, robust=robust,
                 collocation=config.collocation, neighbour_rounds=config.neighbour_rounds,
                 pairs_file=os.path.abspath(pairs_file) if pairs_file else None, time=duration, steps=steps, chunk=chunk,
+                shooting_method=shooting_method, shooting_steps=fs.shooting_steps(config),
                 pairs_digest=float(np.round(np.sum(pairs * np.arange(1, pairs.size + 1).reshape(pairs.shape)), 9)),
                 pairs_sha256=hashlib.sha256(np.ascontiguousarray(pairs, dtype="<f8").tobytes()).hexdigest())
     if part[1] > 1:  # the parts are cut by chunks: a resumed part keeps its chunk and process count
@@ -248,6 +252,8 @@ def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | N
             raise ValueError(f"{out} was solved without the robust mode's neighbour rounds (before they existed); "
                              f"resume it with --no-neighbours")
         older |= {"neighbour_rounds"} - set(old)
+        if "shooting_method" not in old:  # before rk8: RK4 at ``steps``
+            old.update(shooting_method="rk4", shooting_steps=old.get("steps"))
         # Another chunk size gives other results where the neighbour rounds take guesses
         # from a lane's chunk.
         skip = ({"chunk"} if part[1] == 1 and not config.neighbour_rounds else set()) | {"pairs_file"} | older
