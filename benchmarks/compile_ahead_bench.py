@@ -50,8 +50,7 @@ def worker(args) -> None:
     pairs = random_pairs("planar2", args.n, args.seed)
     refill = {"on": True, "off": False, "auto": "auto"}[args.refill]
     cfg = fs.SingleShooting(steps=args.steps, collocation="never", refill=refill, compile_ahead=args.ahead == "on",
-                            shoot_group=None if args.vmap else "auto", rk4_kernel=args.kernel == "on",
-                            shooting_method="rk4" if args.kernel == "on" else "rk8")  # the kernel is RK4
+                            shoot_group=None if args.vmap else "auto", rk4_kernel=args.kernel == "on")
     runs = []
     for r in range(args.repeats):
         before = dict(backend_s)

@@ -116,11 +116,11 @@ def _enable_x64():
 
 def _shooting_args(p: argparse.ArgumentParser) -> None:
     """The root finders' integration of the extremal (``SingleShooting.shooting_method``)."""
-    p.add_argument("--shooting", choices=("rk8", "rk4"), default="rk8",
-                   help="the root finders' integration: rk8 (DOP853's eighth-order formula, fixed steps) or rk4; the "
+    p.add_argument("--shooting", choices=("rk4", "rk8"), default="rk4",
+                   help="the root finders' integration: rk4, or rk8 (DOP853's eighth-order formula, fixed steps); the "
                         "record (cost, trajectory) is RK4 at --steps either way")
     p.add_argument("--shooting-steps", type=int, default=None,
-                   help="its steps (default: ceil(steps / 8) for rk8, steps for rk4)")
+                   help="its steps (default: steps for rk4, ceil(steps / 8) for rk8)")
 
 
 def _common(p: argparse.ArgumentParser, pair: bool = True, free_time: bool = False) -> None:

@@ -158,17 +158,20 @@ class SingleShooting:
     rk4_kernel: bool | str = False
     # The root finders' integration of the extremal (single shooting: the fast path, the
     # continuation, the neighbour rounds, the other costs' and the moving target's stages):
-    # "rk8", the eighth-order formula of DOP853 with a fixed step (``ffjax.integrate``), or
-    # "rk4", in ``shooting_steps`` steps (None: ``ceil(steps / 8)`` for rk8, ``steps`` for
-    # rk4).  The solution is the root of that discrete residual; the record (cost,
-    # trajectory, open-loop replay check) and multiple shooting keep RK4 at ``steps``.
-    # Measured (``benchmarks/shooting_method_bench.py``, 64 planar2 study pairs, 2-core
-    # CPU): at the 54 converged pairs' roots the end state of rk8 at 20 steps (240
-    # right-hand sides) is within 9.5e-8 of the step-refined one, RK4 at 200 steps (800)
-    # within 5.8e-7, and rk8's error is below RK4's at every pair; solved with rk8 at 20
-    # steps the same 54 pairs converge in the same 2,018 iterations, costs within 1.5e-7
-    # relative of RK4's, in 0.37 of RK4's compiled time.
-    shooting_method: str = "rk8"
+    # "rk4", or "rk8", the eighth-order formula of DOP853 with a fixed step
+    # (``ffjax.integrate``), in ``shooting_steps`` steps (None: ``steps`` for rk4,
+    # ``ceil(steps / 8)`` for rk8).  The solution is the root of that discrete residual; the
+    # record (cost, trajectory, open-loop replay check) and multiple shooting keep RK4 at
+    # ``steps``.  Not the default (``benchmarks/shooting_method_bench.py``, planar2 study
+    # pairs): on 64 pairs (2-core CPU) rk8 at 20 steps (240 right-hand sides against RK4's
+    # 800 at 200 steps) solved the same 54 in the same 2,018 iterations, costs within
+    # 1.5e-7 relative, in 0.37 of RK4's compiled time; but on 20,000 (one H200) rk8 at 25
+    # steps is less accurate than RK4 at 200 on 189 of the 17,940 converged pairs' roots
+    # (end-state error up to 2.5e-5 against RK4's 8.3e-6: the fast swings) and converged
+    # 17,864 (89 lost, 13 gained); at 40 steps it is more accurate on every one (at most
+    # 0.19 of RK4's error) yet converged 17,891 (58 lost, 47 of them also lost at 25; 10
+    # gained), and its compiled call took 1.72 times RK4's (1.40 at 25 steps).
+    shooting_method: str = "rk4"
     shooting_steps: int | None = None
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
     robust_root: shooting.LevenbergMarquardt = shooting.LevenbergMarquardt(initial_damping=1e-6, line_search=False)

@@ -193,7 +193,7 @@ def _drop_partial_row(path: str) -> None:
 def run_study(*, system_name: str, n: int | None, seed: int, pairs_file: str | None, duration: float, out: str,
               chunk: int = 32, resume: bool = False, quiet: bool = False, steps: int = 200, robust: bool = True,
               fallback: bool = True, neighbours: bool = True, part: tuple[int, int] = (0, 1),
-              shooting_method: str = "rk8", shooting_steps: int | None = None) -> dict:
+              shooting_method: str = "rk4", shooting_steps: int | None = None) -> dict:
     """The study of spec §5.  ``part = (p, P)``: this process is process ``p`` of ``P``
     (``ffjax study --distributed``): it solves the chunks ``c`` with ``c % P == p`` into
     ``results.part-p-of-P.csv``, and the process that finds every part complete writes
