@@ -59,7 +59,7 @@ from ffjax.constant import Constant
 from ffjax.devices import mesh_size, over_devices, pairs_mesh, spread
 from ffjax.guess import linear_adjoint_guess
 from ffjax.ik import initial_state, inverse_kinematics
-from ffjax.integrate import METHODS, rk4
+from ffjax.integrate import METHODS, integrate, rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
 from ffjax.reference import default_ramp, straight_line
 from ffjax.slots import idle_slots, run_in_slots
@@ -161,8 +161,8 @@ class SingleShooting:
     # "rk4", or "rk8", the eighth-order formula of DOP853 with a fixed step
     # (``ffjax.integrate``), in ``shooting_steps`` steps (None: ``steps`` for rk4,
     # ``ceil(steps / 8)`` for rk8).  The solution is the root of that discrete residual; the
-    # record (cost, trajectory, open-loop replay check) and multiple shooting keep RK4 at
-    # ``steps``.  Not the default (``benchmarks/shooting_method_bench.py``, planar2 study
+    # record of a single-shooting root (cost, trajectory, open-loop replay check) integrates
+    # it with the same formula at ``steps``; multiple shooting keeps RK4 at ``steps``.  Not the default (``benchmarks/shooting_method_bench.py``, planar2 study
     # pairs): on 64 pairs (2-core CPU) rk8 at 20 steps (240 right-hand sides against RK4's
     # 800 at 200 steps) solved the same 54 in the same 2,018 iterations, costs within
     # 1.5e-7 relative, in 0.37 of RK4's compiled time; but on 20,000 (one H200) rk8 at 25
@@ -406,8 +406,10 @@ def _in_groups(one, group: int | None, *args):
 
 
 def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, y_nodes: Array | None = None,
-                    t_nodes: Array | None = None):
-    """The extremal from ``[x0, lam0]`` on ``steps`` RK4 steps: ``(objective, cost, peak |u|,
+                    t_nodes: Array | None = None, method: str = "rk4"):
+    """The extremal from ``[x0, lam0]`` on ``steps`` RK4 steps (``method``: ``"rk8"`` for a
+    single-shooting root of rk8, whose own formula then integrates it, so that the record
+    is not RK4's error away from that root): ``(objective, cost, peak |u|,
     open-loop position error, open-loop velocity error, trajectory)``.  ``objective`` is the
     integral of the problem's running cost, ``cost`` that of ``u^T u / 2`` (spec §2), both
     integrated with the extremal; the open-loop replay runs at ``steps * check_refine``.
@@ -436,7 +438,7 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, 
     if steps % k:
         raise ValueError(f"steps ({steps}) must be a multiple of the {k} segments")
     if k == 1:  # single shooting: no vmap of one lane in the hot loop
-        seg = rk4(rhs, start[0], 0.0, p.duration, steps, save=True)[None]
+        seg = integrate(method, rhs, start[0], 0.0, p.duration, steps, save=True)[None]
     else:
         seg = jax.vmap(lambda y, a, b: rk4(rhs, y, a, b, steps // k, save=True))(start, tn[:-1], tn[1:])
     running = jnp.sum(seg[:, -1, -2:], axis=0)
@@ -469,12 +471,13 @@ def extremal_record(p: ocp.Problem, lam0: Array, steps: int, check_refine: int, 
 @functools.partial(jax.jit, static_argnames=("static",))
 def _finalize(x0: Array, goals: Array, z: Array, static: _Static, goal_velocities: Array | None = None,
               durations: Array | None = None):
-    """Trajectory, objective and cost (integrated with the extremal, RK4), the open-loop replay."""
+    """Trajectory, objective and cost (integrated with the extremal: ``config.shooting_method``
+    at ``config.steps``), the open-loop replay."""
     config = static.config
 
     def one(x_init, goal, zz, gv, duration):
         p = static.problem(x_init, goal, gv, duration)
-        return extremal_record(p, zz[: p.n_state], config.steps, config.check_refine)
+        return extremal_record(p, zz[: p.n_state], config.steps, config.check_refine, method=config.shooting_method)
 
     return over_devices(static.mesh, lambda *a: _over_batch(one, *a), x0, goals, z, goal_velocities, durations)
 

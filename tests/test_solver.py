@@ -63,6 +63,23 @@ def test_batch_lanes_independent_of_their_companions(batch):
         np.testing.assert_allclose(np.asarray(alone.unknowns[0]), np.asarray(batch.unknowns[i]), rtol=1e-10, atol=1e-12)
 
 
+def test_rk8_root_finders_reach_the_same_extremals(batch):
+    """``shooting_method="rk8"`` (DOP853's eighth-order formula, here ceil(100 / 8) = 13
+    steps): the fixture's regular pairs converge by single shooting at the same extremals,
+    and the record, which integrates an rk8 root with rk8, passes the open-loop replay
+    check (recorded with RK4 instead, such a root misses it on hard pairs by RK4's error)."""
+    config = dataclasses.replace(CONFIG, shooting_method="rk8", robust=False)
+    assert fs.shooting_steps(config) == 13
+    idx = [0, 2, 3]
+    sol = fs.solve(SYSTEM, STARTS[idx], GOALS[idx], 4.0, solver=config)
+    for a, i in zip(sol.to_dicts(), idx):
+        b = batch.to_dicts()[i]
+        assert a["converged"] and a["path"] == "single_shooting", a
+        assert a["residual"] <= 1e-9
+        assert a["openloop_position_error"] <= 1e-6 and a["openloop_velocity_error"] <= 1e-6
+        assert a["cost_optimal"] == pytest.approx(b["cost_optimal"], rel=1e-5)
+
+
 def test_another_time_of_motion_compiles_nothing_again(batch):
     """The time of motion is a traced argument of every stage: the batch at another time,
     or with a time per pair, reuses the fixture's programs (before, each new time compiled
