@@ -5,7 +5,7 @@ as ``ffjax.integrate.rk8``, or unrolled with the Butcher coefficients as constan
 
 Per variant: one vmapped ``flow_and_sensitivity`` (end state and forward-difference
 Jacobian, 2 n_q + 1 integrations per lane) of ``--width`` planar2 study pairs at the
-costates ``lam0`` drawn from N(0, 0.002^2): its compile time, then the best of 3 compiled runs,
+costates ``lam0`` drawn from N(0, 0.002^2): its compile time, then the best of 3 compiled runs after a first one,
 and the largest difference from RK4 at 800 steps.  Writes
 ``benchmarks/results/rk8_stage_bench_<backend>.json``.
 """
@@ -15,9 +15,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
-import jax
+from ffjax.cli import serial_lapack
+
+serial_lapack()  # as the command line runs: one OpenBLAS thread
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -32,6 +35,7 @@ from ffjax.system import planar2  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_file  # noqa: E402
+from collocation_bench import timed  # noqa: E402
 
 
 def rk8_unrolled_step(f, t, y, h):
@@ -68,24 +72,16 @@ def main() -> None:
     def program(method, steps):
         def one(x, g, l0):
             return shooting.flow_and_sensitivity(fs.make_problem(system, x, g, 4.0), l0, steps, True, method=method)
-        return jax.jit(jax.vmap(one))
+        return jax.vmap(one)
 
-    ref = program("rk4", 4 * args.rk4_steps)(x0, goals, lam0)[0]
+    ref = jax.jit(program("rk4", 4 * args.rk4_steps))(x0, goals, lam0)[0]
     rows = []
     variants = [("rk4", args.rk4_steps)] + [(m, n) for n in args.rk8_steps for m in ("rk8", "rk8u")]
     for method, steps in variants:
-        f = program(method, steps)
-        t = time.perf_counter()
-        compiled = f.lower(x0, goals, lam0).compile()
-        compile_s = time.perf_counter() - t
-        runs = []
-        for _ in range(3):
-            t = time.perf_counter()
-            out = jax.block_until_ready(compiled(x0, goals, lam0))
-            runs.append(time.perf_counter() - t)
+        out, times = timed(program(method, steps), x0, goals, lam0, repeats=3)
         err = float(jnp.max(jnp.abs(out[0] - ref) / jnp.maximum(jnp.abs(ref), 1.0)))
-        rows.append(dict(method=method, steps=steps, rhs_evals=steps * fi.STAGES.get(method, 12), compile_s=compile_s,
-                         run_s=min(runs), error_vs_rk4_fine=err))
+        rows.append(dict(method=method, steps=steps, rhs_evals=steps * fi.STAGES.get(method, 12), **times,
+                         error_vs_rk4_fine=err))
         rows[-1]["run_ratio_vs_rk4"] = rows[-1]["run_s"] / rows[0]["run_s"]
         rows[-1]["compile_ratio_vs_rk4"] = rows[-1]["compile_s"] / rows[0]["compile_s"]
         print(rows[-1], flush=True)

@@ -117,8 +117,9 @@ def _enable_x64():
 def _shooting_args(p: argparse.ArgumentParser) -> None:
     """The root finders' integration of the extremal (``SingleShooting.shooting_method``)."""
     p.add_argument("--shooting", choices=("rk4", "rk8"), default="rk4",
-                   help="the root finders' integration: rk4, or rk8 (DOP853's eighth-order formula, fixed steps); the "
-                        "record (cost, trajectory) is RK4 at --steps either way")
+                   help="the root finders' integration: rk4, or rk8 (DOP853's eighth-order formula, fixed steps); "
+                        "the record (cost, trajectory, replay check) integrates their root with the same formula at "
+                        "--steps")
     p.add_argument("--shooting-steps", type=int, default=None,
                    help="its steps (default: steps for rk4, ceil(steps / 8) for rk8)")
 

@@ -4,9 +4,10 @@
 * :func:`rk8`: the eighth-order formula of Dormand and Prince's DOP853 (12 stages; Hairer,
   Norsett and Wanner, *Solving Ordinary Differential Equations I*, 2nd ed., Sec. II.10),
   here with a fixed step and without its embedded error estimators.  On the smooth
-  extremals of ffjax it reaches RK4's accuracy in far fewer right-hand-side evaluations
-  (a planar2 extremal, T = 4 s: 10 steps = 120 evaluations are 15x more accurate than RK4's
-  200 steps = 800 evaluations).
+  extremals of ffjax it reaches RK4's accuracy in fewer right-hand-side evaluations (a
+  planar2 extremal, T = 4 s: 10 steps = 120 evaluations are 15x more accurate than RK4's
+  200 steps = 800 evaluations; on the fast swings of some of 20,000 study pairs it needs
+  40 steps = 480 evaluations to stay below RK4's error at 200: README, benchmarks).
 * :func:`integrate`: either by name (``METHODS``).
 
 The stages of a step run as an inner ``lax.scan`` over the Butcher coefficients, so the

@@ -162,15 +162,12 @@ class SingleShooting:
     # (``ffjax.integrate``), in ``shooting_steps`` steps (None: ``steps`` for rk4,
     # ``ceil(steps / 8)`` for rk8).  The solution is the root of that discrete residual; the
     # record of a single-shooting root (cost, trajectory, open-loop replay check) integrates
-    # it with the same formula at ``steps``; multiple shooting keeps RK4 at ``steps``.  Not the default (``benchmarks/shooting_method_bench.py``, planar2 study
-    # pairs): on 64 pairs (2-core CPU) rk8 at 20 steps (240 right-hand sides against RK4's
-    # 800 at 200 steps) solved the same 54 in the same 2,018 iterations, costs within
-    # 1.5e-7 relative, in 0.37 of RK4's compiled time; but on 20,000 (one H200) rk8 at 25
-    # steps is less accurate than RK4 at 200 on 189 of the 17,940 converged pairs' roots
-    # (end-state error up to 2.5e-5 against RK4's 8.3e-6: the fast swings) and converged
-    # 17,864 (89 lost, 13 gained); at 40 steps it is more accurate on every one (at most
-    # 0.19 of RK4's error) yet converged 17,891 (58 lost, 47 of them also lost at 25; 10
-    # gained), and its compiled call took 1.72 times RK4's (1.40 at 25 steps).
+    # it with the same formula at ``steps``; multiple shooting keeps RK4 at ``steps``.  Not
+    # the default (README, benchmarks: ``benchmarks/shooting_method_bench.py``): on 64
+    # planar2 study pairs (2-core CPU) rk8 at 20 steps solved the same 54 in the same
+    # iterations in 0.37 of RK4's compiled time, but on 20,000 (one H200) its error exceeds
+    # RK4's at 200 steps on 362 pairs' roots (none at 40 steps), and its compiled call took
+    # 1.40x (25 steps) and 1.72x (40 steps) RK4's.
     shooting_method: str = "rk4"
     shooting_steps: int | None = None
     # The root finder of the continuation stages (the robust mode): Nielsen damping.
