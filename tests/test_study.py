@@ -254,3 +254,15 @@ def test_a_chunk_cut_by_a_kill_is_solved_again_whole(tmp_path, monkeypatch):
     (plain / "study.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="--no-neighbours"):
         study.run_study(out=str(plain), resume=True, **run)
+    # study.json records the root finders' integration; a folder from before it was solved
+    # with RK4 at its steps: it resumes so, and is refused with rk8.
+    meta = json.loads((tmp_path / "full" / "study.json").read_text())
+    assert (meta["shooting_method"], meta["shooting_steps"]) == ("rk4", 200)
+    for key in ("shooting_method", "shooting_steps"):
+        del meta[key]
+    (cut / "study.json").write_text(json.dumps(meta))
+    assert study.run_study(out=str(cut), resume=True, **run)["n_solved_this_run"] == 0
+    with pytest.raises(ValueError, match="shooting_method"):
+        study.run_study(out=str(cut), resume=True, shooting_method="rk8", **run)
+    with pytest.raises(ValueError, match="shooting_steps"):
+        study.run_study(out=str(tmp_path / "full"), resume=True, shooting_steps=100, **run)
