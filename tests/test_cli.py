@@ -44,6 +44,10 @@ def test_cli_reports_bad_input_clearly():
     assert out.returncode == 2 and "goal_velocity must have shape (2,)" in out.stderr
     out = run_cli("solve", *pair, "--cost", "nope", "--json")
     assert out.returncode == 2 and "invalid choice: 'nope'" in out.stderr
+    out = run_cli("solve", *pair, "--shooting", "rk8", "--shooting-steps", "0", "--json")
+    assert out.returncode == 2 and "shooting_steps must be an integer >= 1" in out.stderr
+    out = run_cli("solve", *pair, "--shooting", "rk5", "--json")
+    assert out.returncode == 2 and "invalid choice: 'rk5'" in out.stderr
 
 
 def test_random_pairs_lie_in_the_paper_rectangle_and_are_seeded():
