@@ -80,7 +80,7 @@ def main() -> None:
     for method, steps in variants:
         out, times = timed(program(method, steps), x0, goals, lam0, repeats=3)
         err = float(jnp.max(jnp.abs(out[0] - ref) / jnp.maximum(jnp.abs(ref), 1.0)))
-        rows.append(dict(method=method, steps=steps, rhs_evals=steps * fi.STAGES.get(method, 12), **times,
+        rows.append(dict(method=method, steps=steps, rhs_evals=steps * (4 if method == "rk4" else len(fi._RK8_B)), **times,
                          error_vs_rk4_fine=err))
         rows[-1]["run_ratio_vs_rk4"] = rows[-1]["run_s"] / rows[0]["run_s"]
         rows[-1]["compile_ratio_vs_rk4"] = rows[-1]["compile_s"] / rows[0]["compile_s"]

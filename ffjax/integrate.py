@@ -108,7 +108,6 @@ def rk8(f: Callable, y0, t0, t1, steps: int, save: bool = False):
 
 
 METHODS = {"rk4": rk4, "rk8": rk8}
-STAGES = {"rk4": 4, "rk8": 12}
 
 
 def integrate(method: str, f: Callable, y0, t0, t1, steps: int, save: bool = False):
