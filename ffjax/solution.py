@@ -150,12 +150,18 @@ class SingleShooting:
     # call 69.8 s instead of 119.3 s, every pair on the same path.  Read on the host alone:
     # not in the jit key.
     compile_ahead: bool | str = dataclasses.field(default="auto", compare=False)
-    # The root finders' integrations (the fast path's and the continuation's; forward
-    # differences) in one Pallas kernel per vmapped call, each lane's RK4 in registers
-    # (``ffjax.rk4_kernel``), instead of ``lax.scan`` over the vmapped right-hand side.
-    # True, False, "auto" (on a GPU) or "interpret" (Pallas's interpreter: a check on a
-    # CPU, slow).  The same arithmetic: the same results to rounding.
-    rk4_kernel: bool | str = False
+    # The root finders' integrations (the fast path's, the continuation's and the neighbour
+    # rounds'; forward differences) in one Pallas kernel per vmapped call, each lane's RK4
+    # in registers (``ffjax.rk4_kernel``), instead of ``lax.scan`` over the vmapped
+    # right-hand side.
+    # True, False, "auto" (the default: on a GPU) or "interpret" (Pallas's interpreter: a
+    # check on a CPU, slow).  The same arithmetic: the same results to rounding.  One H200,
+    # planar2 study pairs (``benchmarks/rk4_kernel_bench.py --n N``, 2026-12-24): 8,000
+    # pairs compiled 8.57 s instead of 21.5 s (2.51x), first call 65.0 s instead of 102.1 s;
+    # 20,000 pairs (another host) 26.5 s instead of 39.0 s (1.47x), first call 114.5 s
+    # instead of 133.1 s; the same pairs converged (one more at 20,000), costs within
+    # 7.3e-9 relative.
+    rk4_kernel: bool | str = "auto"
     # The root finders' integration of the extremal (single shooting: the fast path, the
     # continuation, the neighbour rounds, the other costs' and the moving target's stages):
     # "rk4", or "rk8", the eighth-order formula of DOP853 with a fixed step

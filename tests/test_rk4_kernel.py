@@ -68,3 +68,39 @@ def test_shooting_residual_and_difference_jacobian_through_the_kernel(problem):
 def test_solver_option_is_checked():
     with pytest.raises(ValueError, match="rk4_kernel"):
         fs.SingleShooting(rk4_kernel="gpu")
+
+
+@pytest.mark.parametrize("name", ["torque", "reaction_wrench", "burn"])
+def test_kernel_lowers_to_triton_for_the_problems_a_gpu_default_meets(name):
+    """``rk4_kernel="auto"`` (the default) runs the kernel on every GPU solve whose
+    right-hand side scalarizes: the paper's cost, the largest builtin alternative and a
+    thruster burn with a hard switch (a select on the time) must lower to Triton (for CUDA,
+    from this CPU)."""
+    from ffjax import costs
+    from ffjax.wrench import ThrusterBurn
+
+    cost = costs.BUILTIN.get(name, costs.torque_norm)
+    wrench = ThrusterBurn(force=(0.1, 0.0, 0.0), t_on=1.0, t_off=2.0) if name == "burn" else ocp.no_wrench
+    x0 = initial_state(SYSTEM, np.array([0.6, 0.4]))
+    prob = fs.make_problem(SYSTEM, x0, jnp.array([0.8, 0.5]), 4.0, cost, None, None, wrench)
+    n = 2 * x0.shape[0]
+    program = rk4_kernel.lane_program(ocp.extremal_rhs, Constant(ocp.lane_free(prob)), n, "float64")
+    assert program is not None
+    lanes = jax.vmap(lambda y, t: rk4_kernel.rk4_final(program, y, 0.0, t, 4))
+    lowered = jax.jit(lanes).trace(jnp.zeros((256, n)), jnp.ones(256)).lower(lowering_platforms=("cuda",))
+    assert "ffjax_rk4" in lowered.as_text()
+
+
+def test_lemur4_root_finders_keep_the_scan():
+    """lemur4's state-costate right-hand side is over the scalar programs' operation limit:
+    no kernel program, so ``integrate_extremal`` integrates it with ``lax.scan`` even where
+    the kernel is asked for (the GPU default)."""
+    from ffjax.system import lemur4
+
+    spatial = lemur4()
+    xs = initial_state(spatial, np.array([0.8, -0.1, 0.4]))
+    ps = fs.make_problem(spatial, xs, jnp.array([0.8, -0.1, 0.6]), 4.0)
+    lam0 = jnp.zeros(xs.shape[0])
+    assert shooting._lane_program(ps, jnp.concatenate([ps.x0, lam0])) is None
+    with_kernel = jax.make_jaxpr(lambda l0: shooting.integrate_extremal(ps, l0, 2, kernel=True))(lam0)
+    assert "pallas_call" not in str(with_kernel)
