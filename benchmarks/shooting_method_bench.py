@@ -88,8 +88,10 @@ def end_state_errors(system, pairs, sol, rk8_steps: list[int]) -> dict:
         out["rk8"][str(n)] = dict(error=e.tolist(), max=float(e.max()), median=float(np.median(e)),
                                   worse_than_rk4=int(np.sum(e > rk4)), max_ratio_to_rk4=float(np.max(e / rk4)))
     out["rk4"].update(max=float(rk4.max()), median=float(np.median(rk4)))
+    out["reference_400_vs_800_max"] = max(out["reference_400_vs_800"])
     if len(conv) > PER_PAIR_LIMIT:  # the summaries only: 20,000 pairs' lists are 3 MB
-        out.update(converged_pairs=len(conv), reference_400_vs_800_max=max(out.pop("reference_400_vs_800")))
+        out.update(converged_pairs=len(conv))
+        del out["reference_400_vs_800"]
         del out["pairs"], out["rk4"]["error"]
         for a in out["rk8"].values():
             del a["error"]
@@ -111,10 +113,8 @@ def main() -> None:
                  iterations=int(np.sum(base.iterations)), first_call_s=first, compiled_s=compiled)]
     print(rows[0], flush=True)
     accuracy = end_state_errors(system, pairs, base, args.rk8_steps)
-    ref_max = accuracy["reference_400_vs_800_max"] if "reference_400_vs_800_max" in accuracy else max(
-        accuracy["reference_400_vs_800"])
     print("end-state error, rk4", BASE.steps, "max", accuracy["rk4"]["max"], "median", accuracy["rk4"]["median"],
-          "reference 400 vs 800 max", ref_max, flush=True)
+          "reference 400 vs 800 max", accuracy["reference_400_vs_800_max"], flush=True)
     for n, a in accuracy["rk8"].items():
         print("  rk8", n, {k: v for k, v in a.items() if k != "error"}, flush=True)
     conv0, cost0 = np.asarray(base.converged), np.asarray(base.cost_optimal)
