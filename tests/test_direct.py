@@ -3,13 +3,10 @@
 Small sizes on planar2 (its derivative graphs compile in seconds; lemur4's take minutes,
 see benchmarks/lemur4_paper_case.py).  One jitted direct solve is shared by the tests."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from fresh_interpreter import arrays_in_child
 
 import ffjax
 from ffjax import direct, ocp, shooting
@@ -22,26 +19,12 @@ pytestmark = pytest.mark.xdist_group("direct")
 OPTIONS = direct.DirectTranscription(knots=41, substeps=2)
 
 
-def problem():
-    system = ffjax.planar2()
-    return make_problem(system, initial_state(system, np.array([0.5, 0.3])), np.array([0.8, 0.6]), 4.0)
-
-
-def direct_solve() -> dict:
-    """The shared direct solve, as arrays: ``z0`` and the :class:`DirectResult`'s fields."""
-    z0, res = jax.jit(lambda pp: direct.direct_guess(pp, OPTIONS))(problem())
-    return dict(z0=z0, **{f.name: getattr(res, f.name) for f in dataclasses.fields(res)})
-
-
 @pytest.fixture(scope="module")
-def case(tmp_path_factory):
-    """Compiled and solved in a fresh interpreter: in a worker that had compiled much of the
-    suite, this compilation segfaulted in the last seven clean-clone suites
-    (``tests/fresh_interpreter.py``)."""
-    arrays = {k: jnp.asarray(v) for k, v in
-              arrays_in_child("test_direct", "direct_solve", [], tmp_path_factory.mktemp("direct")).items()}
-    z0 = arrays.pop("z0")
-    return problem(), z0, direct.DirectResult(**arrays)
+def case():
+    system = ffjax.planar2()
+    p = make_problem(system, initial_state(system, np.array([0.5, 0.3])), np.array([0.8, 0.6]), 4.0)
+    z0, res = jax.jit(lambda pp: direct.direct_guess(pp, OPTIONS))(p)
+    return p, z0, res
 
 
 def test_direct_converges_and_meets_terminal_conditions(case):

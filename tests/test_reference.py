@@ -1,10 +1,13 @@
 """The straight-line reference (spec §3)."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from fresh_interpreter import arrays_in_child
 
 from ffjax import dynamics as dyn
 from ffjax.ik import initial_state
@@ -32,15 +35,39 @@ def checked_quantities(system, start, goal) -> dict:
                 q=ref.q, lin=lin, ang=ang)
 
 
-def checked_case(name: str) -> dict:
-    return checked_quantities(*CASES[name])
+# Each straight line is compiled and checked in a fresh interpreter: in a pytest worker
+# that had compiled much of the suite before, jaxlib 0.10.2's CPU backend segfaulted on
+# the worker's main thread (faulthandler) compiling lemur4's (an 18 MB executable;
+# ``backend_compile_and_load``, three clean-clone suites) and, once, writing planar2's to
+# the persistent cache (``compilation_cache.put_executable_and_time``, a clean-clone suite
+# of 2026-12-19), never in a fresh process (1 MiB and 4 MiB main-thread stacks included).
+# A crash there fails this test with the child's output, not the worker.  The child sets
+# up as the entry points do, without the suite's cache (no ``JAX_*`` variables).
+CHILD = """
+import sys
+from ffjax.cli import large_thread_stacks, serial_lapack
+large_thread_stacks(); serial_lapack()
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_reference import CASES, checked_quantities
+np.savez(sys.argv[2], **checked_quantities(*CASES[sys.argv[3]]))
+"""
+
+
+def checked_in_child(name: str, tmp_path) -> dict:
+    out = tmp_path / "ref.npz"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    proc = subprocess.run([sys.executable, "-c", CHILD, os.path.dirname(__file__), str(out), name],
+                          capture_output=True, text=True, timeout=900, env=env)
+    assert proc.returncode == 0, f"child exited with {proc.returncode}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return dict(np.load(out))
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_reference_reaches_goal_at_rest_with_zero_momentum(name, tmp_path):
-    """Each straight line is compiled and checked in a fresh interpreter (lemur4's is an
-    18 MB executable; ``tests/fresh_interpreter.py`` says why)."""
-    ref = arrays_in_child("test_reference", "checked_case", [name], tmp_path)
+    ref = checked_in_child(name, tmp_path)
     assert not bool(ref["singular"])
     assert float(ref["position_error"]) < 1e-9
     assert float(ref["velocity_error"]) < 1e-9
