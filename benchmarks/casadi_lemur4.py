@@ -33,7 +33,7 @@ from casadi_collocation import CasadiModel, Collocation, check_dynamics  # noqa:
 
 from ffjax.ik import initial_state  # noqa: E402
 from ffjax.reference import _reference_jit  # noqa: E402
-from ffjax.study import _reachable, random_pairs  # noqa: E402
+from ffjax.study import random_pairs, reachable_pairs  # noqa: E402
 from ffjax.system import lemur4  # noqa: E402
 
 
@@ -96,7 +96,7 @@ def main():
         col = prev[0]
         for i, pair in enumerate(random_pairs("lemur4", args.random, 0)):
             st, go = pair[:3], pair[3:]
-            row = dict(index=i, start=st.tolist(), goal=go.tolist(), reachable=_reachable(system, st, go))
+            row = dict(index=i, start=st.tolist(), goal=go.tolist(), reachable=bool(reachable_pairs(system, np.concatenate([st, go])[None])[0]))
             if row["reachable"]:
                 x0, ref = straight(system, st, go)
                 t0 = time.perf_counter()

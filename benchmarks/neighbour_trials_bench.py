@@ -17,8 +17,10 @@ whatever the number of its lanes.  Writes ``benchmarks/results/neighbour_trials_
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
+import pstats
 import sys
 import time
 
@@ -42,7 +44,8 @@ from ffjax.system import preset  # noqa: E402
 def instrument(rounds: list, slot_runs: list) -> None:
     """Record every neighbour round (``fs._shoot_robust``, called by ``_from_neighbours``
     alone) and every slot run (``fs.run_in_slots``: the caller's name, width, jobs, calls,
-    and per call its wall time (host arrays out: the device's work done) and the slots
+    and per call its wall time (host arrays out: the device's work done), its width (the
+    narrower calls of a run's last lanes, ``SingleShooting.refill_tail``) and the slots
     still running after it)."""
     shoot_robust, run_in_slots = fs._shoot_robust, fs.run_in_slots
 
@@ -54,22 +57,35 @@ def instrument(rounds: list, slot_runs: list) -> None:
                            trials_solved=np.asarray(it)[ok].tolist(), trials_failed=np.asarray(it)[~ok].tolist()))
         return z, residual, result, it
 
-    def slots(advance, state, width, jobs, x0, durations, trials, follow=None):
-        call_s, running = [], []
+    def slots(advance, state, width, jobs, x0, durations, trials, follow=None, tail=None):
+        call_s, running, widths = [], [], []
 
         def counted(*args):
             t0 = time.perf_counter()
             out = advance(*args)
             call_s.append(time.perf_counter() - t0)
             running.append(int(np.sum(~np.asarray(out[1]))))
+            widths.append(int(np.shape(args[0])[0]))
             return out
 
         t = time.perf_counter()
-        run_in_slots(counted, state, width, jobs, x0, durations, trials, follow)
-        slot_runs.append(dict(caller=sys._getframe(1).f_code.co_name + " <- " + sys._getframe(2).f_code.co_name, width=int(width), jobs=len(jobs), calls=len(call_s),
-                              wall_s=time.perf_counter() - t, call_s=call_s, running_after=running))
+        run_in_slots(counted, state, width, jobs, x0, durations, trials, follow, tail)
+        slot_runs.append(dict(caller=sys._getframe(1).f_code.co_name + " <- " + sys._getframe(2).f_code.co_name, width=int(width),
+                              tail_width=None if tail is None else int(tail.width), jobs=len(jobs), calls=len(call_s),
+                              wall_s=time.perf_counter() - t, call_s=call_s, running_after=running, call_widths=widths))
 
     fs._shoot_robust, fs.run_in_slots = robust, slots
+
+
+def ffjax_functions(profiler: cProfile.Profile, top: int) -> list[dict]:
+    """The ``top`` ffjax functions of most cumulative time in ``profiler``'s run: where the
+    host waits (a host array of a device result blocks until the device has computed it,
+    so the device's work shows in the function that first reads it)."""
+    stats = pstats.Stats(profiler).stats
+    rows = [dict(function=f"{os.path.relpath(path, os.path.dirname(HERE))}:{line}:{name}", calls=int(nc),
+                 cumulative_s=float(ct), own_s=float(tt))
+            for (path, line, name), (cc, nc, tt, ct, callers) in stats.items() if f"{os.sep}ffjax{os.sep}" in path]
+    return sorted(rows, key=lambda r: -r["cumulative_s"])[:top]
 
 
 def summary(trials: list) -> dict | None:
@@ -86,33 +102,48 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2)
     ap.add_argument("--slots", action="store_true", help="refilled slots, one vmapped call per stage (the GPU's way)")
     ap.add_argument("--repeat", type=int, default=1, help="solves of the same pairs; the later ones compiled")
+    ap.add_argument("--no-tail", action="store_true", help="refill_tail=False: no narrower calls for a run's last lanes")
+    ap.add_argument("--profile", type=int, default=0,
+                    help="cProfile the last solve: its N ffjax functions of most cumulative time")
     ap.add_argument("--tag", default=None)
     args = ap.parse_args()
     rounds, slot_runs = [], []
     instrument(rounds, slot_runs)
     pts = random_pairs("planar2", args.n, args.seed).reshape(args.n, 2, -1)
     options = dict(refill=True, shoot_group=None) if args.slots else {}
+    if args.no_tail:
+        options["refill_tail"] = False
     solver = fs.SingleShooting(collocation="never", **options)
-    solves = []
-    for _ in range(args.repeat):
+    solves, profile = [], None
+    for k in range(args.repeat):
         rounds.clear()
         slot_runs.clear()
+        profiler = cProfile.Profile() if args.profile and k == args.repeat - 1 else None
         t = time.perf_counter()
+        if profiler is not None:
+            profiler.enable()
         sol = fs.solve(preset("planar2"), pts[:, 0], pts[:, 1], 4.0, solver=solver)
         wall = time.perf_counter() - t
+        if profiler is not None:
+            profiler.disable()
+            profile = ffjax_functions(profiler, args.profile)
         solves.append(dict(wall_s=wall, converged=int(np.asarray(sol.converged).sum()),
                            rounds=[dict({k: v for k, v in r.items() if not k.startswith("trials")},
                                         trials_solved=summary(r["trials_solved"]),
                                         trials_failed=summary(r["trials_failed"])) for r in rounds],
                            slot_runs=[dict(r) for r in slot_runs]))
         print(dict(wall_s=wall, converged=solves[-1]["converged"],
-                   slot_runs=[(r["caller"], r["width"], r["jobs"], r["calls"], round(r["wall_s"], 3)) for r in slot_runs]),
+                   slot_runs=[(r["caller"], r["width"], r["jobs"], r["calls"], sum(w != r["width"] for w in r["call_widths"]),
+                               round(r["wall_s"], 3)) for r in slot_runs]),
               flush=True)
     doc = dict(command="PYTHONPATH=. .venv/bin/python benchmarks/neighbour_trials_bench.py " + " ".join(sys.argv[1:]),
                backend=jax.default_backend(), devices=[str(d) for d in jax.devices()], n=args.n, seed=args.seed,
-               slots=args.slots, wall_s_with_compilation=solves[0]["wall_s"], converged=solves[0]["converged"],
-               rounds=solves[0]["rounds"], slot_runs=solves[0]["slot_runs"], later_solves=solves[1:])
+               slots=args.slots, refill_tail=not args.no_tail, wall_s_with_compilation=solves[0]["wall_s"], converged=solves[0]["converged"],
+               rounds=solves[0]["rounds"], slot_runs=solves[0]["slot_runs"], later_solves=solves[1:],
+               profile_of_last_solve=profile)
     print(json.dumps(dict(rounds=doc["rounds"]), indent=1))
+    for row in profile or []:
+        print(f"{row['cumulative_s']:9.3f} s {row['own_s']:8.3f} s own {row['calls']:7d} calls  {row['function']}")
     print(results_file.write(f"neighbour_trials_bench{'_' + args.tag if args.tag else ''}", doc))
 
 

@@ -37,7 +37,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from ffjax_staged import timed_solve  # noqa: E402
 
 from ffjax import solution as fs  # noqa: E402
-from ffjax.study import _reachable, random_pairs  # noqa: E402
+from ffjax.study import random_pairs, reachable_pairs  # noqa: E402
 from ffjax.system import planar2  # noqa: E402
 
 
@@ -67,7 +67,7 @@ def main():
     t_start = time.perf_counter()
     for n in args.sizes:
         pairs = random_pairs("planar2", n, 0)
-        pairs = pairs[[_reachable(system, p[:2], p[2:]) for p in pairs]]
+        pairs = pairs[reachable_pairs(system, pairs)]
         chunk = min(args.chunk, len(pairs))
         row = dict(n_requested=n, n=int(len(pairs)), chunk=chunk, chunks=[], complete=False)
         res["sizes"].append(row)

@@ -115,6 +115,14 @@ def wait(fn: Ahead, *args, **kwargs) -> None:
         future.result()
 
 
+def compiling(fn: Ahead, *args, **kwargs) -> bool:
+    """Whether a submitted compilation of ``fn`` for arguments shaped like these is still
+    running (a call now would wait for it)."""
+    with _LOCK:
+        future = _PENDING.get(_signature(fn.jitted, args, kwargs))
+    return future is not None and not future.done()
+
+
 def pending() -> int:
     """The submitted compilations not finished yet."""
     with _LOCK:

@@ -14,11 +14,21 @@ next stage), so lanes run through their stages without waiting for each other.  
 lane's trials are those of its own root find alone, whatever shares its call: on a CPU the
 results equal a solve without slots to the bit (``tests/test_solver.py``).  One
 compilation per width and root finder.
+
+A run's last lanes (``tail``): once its running and queued lanes fit in a narrower width,
+the run goes on in calls of that width, its lanes moved into the first slots of the
+narrower arrays (host arrays: a copy), so that its last calls stop paying for idle slots.
+Every lane still makes the same trials, so its result is the same.  On one H200, of a
+20,000-pair chunk's 134 compiled calls of 5,000 slots, 58 ran with fewer than 1,250 lanes
+(most of the continuation's 72), and a call's time hardly depends on its running lanes
+(the fast path's 90 ms, the continuation's 77 ms, the neighbour rounds' 85-110 ms; 2026-12-24,
+``benchmarks/neighbour_trials_bench.py --n 20000 --slots``).
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 from typing import Callable
 
 import jax
@@ -29,8 +39,20 @@ import numpy as np
 Job = tuple[int, np.ndarray, np.ndarray]
 
 
+@dataclasses.dataclass(frozen=True)
+class Tail:
+    """The narrower calls of a run's last lanes: ``width`` slots, its lanes moved to the
+    slots ``order[:k]`` (:func:`ffjax.devices.spread`, each device its share), once
+    ``ready()`` (its program compiled, or not being compiled ahead: no wait)."""
+
+    width: int
+    order: np.ndarray
+    ready: Callable[[], bool] = lambda: True
+
+
 def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0: np.ndarray,
-                 durations: np.ndarray | None, trials: int, follow: Callable | None = None) -> None:
+                 durations: np.ndarray | None, trials: int, follow: Callable | None = None,
+                 tail: Tail | None = None) -> None:
     """Run ``jobs`` through ``width`` slots of ``advance``.
 
     ``advance(x0, goals, z0, fresh, state, stop_at, durations) -> (state, finished, z,
@@ -41,7 +63,8 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
     ``durations`` are per lane of the caller (indexed by a job's lane).  Every finished job
     calls ``follow(lane, z, residual, result, iterations)``, which may return the lane's
     next ``(goal, z0)``.  Idle slots start from NaN (their root find ends at its first
-    trial) and copy the first job's other inputs."""
+    trial) and copy the first job's other inputs.  ``tail``: narrower calls once the run's
+    lanes fit in ``tail.width`` (:class:`Tail`)."""
     if not jobs:
         return
     queue = collections.deque(jobs)
@@ -61,6 +84,8 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
             fresh[slot], it[slot] = True, 0
         if np.all(slot_lane < 0):
             return
+        if tail is not None and tail.width < width and not queue and np.sum(slot_lane >= 0) <= tail.width and tail.ready():
+            width, slot_lane, (xs, goals, z0, fresh, state, it, ds) = _narrow(tail, slot_lane, (xs, goals, z0, fresh, state, it, ds))
         stop_at = it + trials
         state, finished, z, residual, result, iterations = advance(xs, goals, z0, fresh, state, stop_at, ds)
         finished, it = np.asarray(finished), np.array(state["it"])
@@ -74,6 +99,33 @@ def run_in_slots(advance: Callable, state: dict, width: int, jobs: list[Job], x0
             nxt = None if follow is None else follow(lane, z[slot], residual[slot], int(result[slot]), int(iterations[slot]))
             if nxt is not None:
                 queue.appendleft((lane, nxt[0], nxt[1]))
+
+
+def _narrow(tail: Tail, slot_lane: np.ndarray, arrays: tuple) -> tuple:
+    """The running slots of ``arrays`` (``(xs, goals, z0, fresh, state, it, durations)``,
+    host arrays) moved to the slots ``tail.order[:k]`` of ``tail.width``; the other new
+    slots idle (NaN guess, fresh, as :func:`idle_slots` makes them).  Returns ``(width,
+    slot_lane, arrays)``."""
+    keep = np.flatnonzero(slot_lane >= 0)
+    to = np.asarray(tail.order)[: keep.size]
+    first = keep[0]
+
+    def move(a):
+        if a is None:
+            return None
+        out = np.repeat(a[first:first + 1], tail.width, axis=0)
+        out[to] = a[keep]
+        return out
+
+    xs, goals, z0, fresh, state, it, ds = arrays
+    new = [move(a) for a in (xs, goals, z0, fresh, it, ds)]
+    idle = np.ones(tail.width, bool)
+    idle[to] = False
+    new[2][idle], new[3][idle], new[4][idle] = np.nan, True, 0
+    lanes = np.full(tail.width, -1)
+    lanes[to] = slot_lane[keep]
+    xs, goals, z0, fresh, it, ds = new
+    return tail.width, lanes, (xs, goals, z0, fresh, jax.tree.map(move, state), it, ds)
 
 
 def idle_slots(state: dict, width: int, x0: np.ndarray, goal: np.ndarray, z: np.ndarray, duration) -> tuple:

@@ -58,11 +58,11 @@ from ffjax.collocation_stage import CollocationStage, default_stage, solve_by_co
 from ffjax.constant import Constant
 from ffjax.devices import mesh_size, over_devices, pairs_mesh, spread
 from ffjax.guess import linear_adjoint_guess
-from ffjax.ik import initial_state, inverse_kinematics
+from ffjax.ik import initial_state, initial_states, inverse_kinematics, reachable_angles
 from ffjax.integrate import METHODS, integrate, rk4
 from ffjax.kinematics import end_effector_position, end_effector_velocity
 from ffjax.reference import default_ramp, straight_line
-from ffjax.slots import idle_slots, run_in_slots
+from ffjax.slots import Tail, idle_slots, run_in_slots
 from ffjax.system import System
 
 Array = jax.Array
@@ -140,6 +140,14 @@ class SingleShooting:
     # converged, costs within 4.5e-10 relative.  Read on the host alone: not in the jit key.
     refill: bool | str = dataclasses.field(default="auto", compare=False)
     refill_trials: int = dataclasses.field(default=2, compare=False)
+    # A refilled-slot run's last lanes in narrower calls (``ffjax.slots.Tail``): once its
+    # lanes fit in a quarter of the slots, the run goes on in calls of that quarter (a
+    # second program per root finder, compiled ahead with the others and used once
+    # compiled).  The same trials per lane, so the same results (bitwise on a CPU).  "auto"
+    # (the default): on an accelerator, where a call's time hardly depends on how many of
+    # its slots still run (on a CPU, where refill is off by default, it would add a
+    # compilation on the main thread).  Read on the host alone: not in the jit key.
+    refill_tail: bool | str = dataclasses.field(default="auto", compare=False)
     # The later stages' programs (the fast path's and the robust root finder's, the
     # continuation's straight line at its width, the record) compiled in background threads
     # (``ffjax.compile_ahead``) while a batch's straight line compiles and runs, instead of
@@ -193,7 +201,7 @@ class SingleShooting:
         rounds = self.neighbour_rounds
         if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
             raise ValueError(f"SingleShooting.neighbour_rounds must be an integer >= 0, got {rounds!r}")
-        for name in ("refill", "compile_ahead"):
+        for name in ("refill", "compile_ahead", "refill_tail"):
             if getattr(self, name) not in (True, False, "auto"):
                 raise ValueError(f"SingleShooting.{name} must be True, False or 'auto', got {getattr(self, name)!r}")
         if self.rk4_kernel not in (True, False, "auto", "interpret"):
@@ -517,9 +525,13 @@ def validate_pairs(system: System, starts: np.ndarray, goals: np.ndarray, durati
         ramp = float(default_ramp(system, d))
         if 2.0 * ramp > d + 1e-12:
             raise ValueError(f"time of motion {d} s is shorter than the two {ramp} s ramps of the straight line")
-    for g in goals:
-        inverse_kinematics(system, g, "goal point")
-    return np.stack([initial_state(system, s) for s in starts])
+    _, goal_ok = reachable_angles(system, goals)
+    x0, start_ok = initial_states(system, starts)
+    for i in np.flatnonzero(~goal_ok)[:1]:
+        inverse_kinematics(system, goals[i], "goal point")  # raises its error
+    for i in np.flatnonzero(~start_ok)[:1]:
+        initial_state(system, starts[i])  # raises its error
+    return x0
 
 
 def _per_pair(name: str, value, batch: int, width: int) -> np.ndarray | None:
@@ -652,11 +664,16 @@ def _submit_later_stages(static: _Static, x0, starts, goals, z: jax.ShapeDtypeSt
     lane_z = np.zeros((1,) + tuple(z.shape[1:]), z.dtype)
     d = None if dur is None else np.zeros(width, np.float64)
 
+    tails = []  # the narrower calls' programs, after the others
+
     def root_finder(s: _Static, fast: bool):
         if _refills(s) and isinstance(s.config.root, shooting.LevenbergMarquardt):  # slots of _slot_width lanes
-            xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(s, lane_z), width, x0[0], goals[0], lane_z[0],
-                                                          None if dur is None else 0.0)
+            d0 = None if dur is None else 0.0
+            xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(s, lane_z), width, x0[0], goals[0], lane_z[0], d0)
             compile_ahead.submit(_advance, xs, gs, zs, fresh, state, it + config.refill_trials, ds, s)
+            tail = _slot_tail(s, width, lane_z, x0[0], goals[0], d0)
+            if tail is not None:
+                tails.append((s, tail.width))
         elif fast:  # the whole batch: the prepared guesses (device arrays), the batch's durations
             compile_ahead.submit(_shoot, x0, goals, z, s, None, dur)
         else:  # _robust_shooter's host arrays
@@ -670,6 +687,10 @@ def _submit_later_stages(static: _Static, x0, starts, goals, z: jax.ShapeDtypeSt
             compile_ahead.submit(_prepare, *(np.zeros((width,) + a.shape[1:], a.dtype) for a in (x0, starts, goals)), static, d)
     if record:
         compile_ahead.submit(_finalize, x0, goals, np.zeros((b,) + tuple(z.shape[1:]), z.dtype), static, None, dur)
+    for s, narrow in tails:
+        xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(s, lane_z), narrow, x0[0], goals[0], lane_z[0],
+                                                      None if dur is None else 0.0)
+        compile_ahead.submit(_advance, xs, gs, zs, fresh, state, it + config.refill_trials, ds, s)
 
 
 def _collocation_first(static: _Static) -> bool:
@@ -703,18 +724,29 @@ def _collocate_failed(static: _Static, out: dict, ok, x0, starts, goals, dur) ->
 
 def nearest_solved(points: np.ndarray, durations: np.ndarray, solved: np.ndarray, lanes: np.ndarray) -> np.ndarray:
     """For each of ``lanes``, the nearest of the ``solved`` lanes by the Euclidean distance of
-    their ``points`` (B, d) among those of the same ``durations`` (B,); -1 where none.  Ties
-    go to the lowest lane index."""
+    their ``points`` (B, d) among those of the same ``durations`` (B,); -1 where none.  A
+    tie of two goes to the lower lane index.  A k-d tree per time of motion
+    (``scipy.spatial.cKDTree``; scipy comes with jax): a 20,000-pair chunk's neighbour
+    rounds (about 3,800 lanes against 16,000 solved) took 5.2 s on one H200's host with
+    every distance computed, which this takes in milliseconds."""
+    from scipy.spatial import cKDTree
+
+    lanes = np.asarray(lanes)
     out = np.full(lanes.shape, -1)
-    if solved.size == 0:
+    if solved.size == 0 or lanes.size == 0:
         return out
-    block = max(1, 2**22 // (solved.size * points.shape[1]))  # lanes per block: distance arrays of 32 MiB at most
-    for lo in range(0, lanes.size, block):
-        part = lanes[lo:lo + block]
-        dist = np.linalg.norm(points[part, None, :] - points[None, solved, :], axis=-1)
-        dist = np.where(durations[part, None] == durations[None, solved], dist, np.inf)
-        k = np.argmin(dist, axis=1)
-        out[lo:lo + block] = np.where(np.isfinite(dist[np.arange(part.size), k]), solved[k], -1)
+    for d in np.unique(durations[lanes]):
+        pool = solved[durations[solved] == d]
+        mine = np.flatnonzero(durations[lanes] == d)
+        if pool.size == 0:
+            continue
+        two = min(2, pool.size)
+        dist, k = cKDTree(points[pool]).query(points[lanes[mine]], k=two)
+        dist, k = dist.reshape(mine.size, two), k.reshape(mine.size, two)
+        best = pool[k[:, 0]]
+        if two == 2:  # the tree returns tied neighbours in any order
+            best = np.where(dist[:, 1] == dist[:, 0], np.minimum(best, pool[k[:, 1]]), best)
+        out[mine] = best
     return out
 
 
@@ -1035,6 +1067,29 @@ def _slot_width(static: _Static, b: int) -> int:
     return _continuation_width(static.config, b, mesh_size(static.mesh))
 
 
+def _slot_tail(static: _Static, width: int, z: np.ndarray, x0: np.ndarray, goal: np.ndarray, duration) -> Tail | None:
+    """The narrower calls of a slot run of ``width`` slots (``SingleShooting.refill_tail``):
+    a quarter of them (a multiple of the devices that split ``width``), ready unless their
+    program is still being compiled ahead; ``None`` where off or no narrower.  ``z``
+    (1, m), ``x0``, ``goal`` and ``duration`` (or ``None``): one lane's, for the shapes."""
+    flag = static.config.refill_tail
+    if not (jax.default_backend() != "cpu" if flag == "auto" else flag):
+        return None
+    devices = mesh_size(static.mesh)
+    narrow = -(-width // 4)
+    if width % devices == 0:
+        narrow = -(-narrow // devices) * devices
+    if narrow >= width:
+        return None
+    xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(static, z), narrow, x0, goal, z[0], duration)
+    stop_at = it + static.config.refill_trials
+
+    def ready() -> bool:
+        return not compile_ahead.compiling(_advance, xs, gs, zs, fresh, state, stop_at, ds, static)
+
+    return Tail(narrow, spread(narrow, devices), ready)
+
+
 def _shoot_in_slots(static: _Static, x0, goals, z0, dur, lanes=None) -> shooting.RootResult:
     """:func:`_shoot` of ``lanes`` (default: all) in refilled slots; host arrays of those lanes."""
     b = x0.shape[0]
@@ -1052,8 +1107,10 @@ def _shoot_in_slots(static: _Static, x0, goals, z0, dur, lanes=None) -> shooting
         z[i], residual[i], result[i], iterations[i] = zz, res, code, its
 
     jobs = [(int(i), goals[i], z0[i]) for i in lanes]
-    run_in_slots(functools.partial(_slot_call, static), _lane_state(static, z0), _slot_width(static, b), jobs, x0, dl,
-                 static.config.refill_trials, record)
+    width = _slot_width(static, b)
+    tail = _slot_tail(static, width, z0[:1], x0[0], goals[0], None if dl is None else 0.0)
+    run_in_slots(functools.partial(_slot_call, static), _lane_state(static, z0), width, jobs, x0, dl,
+                 static.config.refill_trials, record, tail)
     return shooting.RootResult(z=z, residual=residual, iterations=iterations, result=result)
 
 
@@ -1090,5 +1147,8 @@ def _continue_in_slots(static: _Static, width, x0l, sl, gl, dl, alpha0, z, total
 
     robust = _robust_static(static)
     jobs = [(int(i), goal(i), z[i]) for i in np.flatnonzero(ok)]
+    if not jobs:
+        return
+    tail = _slot_tail(robust, width, z[:1], x0l[0], gl[0], None if dl is None else 0.0)
     run_in_slots(functools.partial(_slot_call, robust), _lane_state(robust, z), width, jobs, x0l, dl,
-                 config.refill_trials, follow)
+                 config.refill_trials, follow, tail)

@@ -36,7 +36,7 @@ import numpy as np
 
 from ffjax import solution as fs
 from ffjax.atomic import atomic_file
-from ffjax.ik import initial_state, inverse_kinematics
+from ffjax.ik import reachable_angles
 from ffjax.system import System, preset
 
 BOXES = {
@@ -82,13 +82,14 @@ def read_pairs(path: str, system: System) -> np.ndarray:
     return np.asarray(rows)
 
 
-def _reachable(system: System, start, goal) -> bool:
-    try:
-        initial_state(system, start)
-        inverse_kinematics(system, goal, "goal point")
-        return True
-    except ValueError:
-        return False
+def reachable_pairs(system: System, pairs: np.ndarray) -> np.ndarray:
+    """Whether each row ``[start, goal]`` of ``pairs`` (B, 2 n_task) has a start and a goal
+    that :func:`ffjax.ik.inverse_kinematics` reaches (B,)."""
+    pairs = np.asarray(pairs, dtype=np.float64)
+    k = system.n_task
+    if pairs.ndim != 2 or pairs.shape[1] != 2 * k:
+        raise ValueError(f"pairs must have shape (B, {2 * k}) for {system.name}, got {pairs.shape}")
+    return reachable_angles(system, pairs[:, :k])[1] & reachable_angles(system, pairs[:, k:])[1]
 
 
 def _fmt(v) -> str:
@@ -106,7 +107,7 @@ def solve_chunk(system: System, pairs: np.ndarray, duration: float, config: fs.S
     local devices, which split it (:mod:`ffjax.devices`); a spatial system's pairs, solved
     one after another, to ``chunk`` only."""
     k = system.n_task
-    ok = np.array([_reachable(system, p[:k], p[k:]) for p in pairs])
+    ok = reachable_pairs(system, pairs)
     recs: list[dict | None] = [None] * len(pairs)
     idx = np.flatnonzero(ok)
     if idx.size:

@@ -118,11 +118,12 @@ def test_another_time_of_motion_compiles_nothing_again(batch):
 
 def test_refilled_slots_give_every_lane_its_own_result(batch):
     """Root finds in refilled slots (``SingleShooting.refill``, the default on an
-    accelerator) in 2 slots for the 4 lanes: the fast path, the continuation's stages and
-    the neighbour rounds pass their lanes through the slots, and every lane ends as in the
-    fixture's calls (on a CPU, to the bit)."""
+    accelerator) in 2 slots for the 4 lanes, a run's last lane in calls of one slot
+    (``refill_tail``): the fast path, the continuation's stages and the neighbour rounds
+    pass their lanes through the slots, and every lane ends as in the fixture's calls (on a
+    CPU, to the bit)."""
     refilled = fs.solve(SYSTEM, STARTS, GOALS, 4.0, solver=dataclasses.replace(CONFIG, refill=True, refill_trials=3,
-                                                                               continuation_group=2))
+                                                                               continuation_group=2, refill_tail=True))
     assert [r["path"] for r in refilled.to_dicts()] == [r["path"] for r in batch.to_dicts()]
     for name in ("iterations", "residual", "cost_optimal", "unknowns", "converged"):
         np.testing.assert_array_equal(np.asarray(getattr(refilled, name)), np.asarray(getattr(batch, name)))
@@ -130,6 +131,8 @@ def test_refilled_slots_give_every_lane_its_own_result(batch):
         fs.SingleShooting(refill_trials=0)
     with pytest.raises(ValueError, match="refill must be True, False or 'auto'"):
         fs.SingleShooting(refill="yes")
+    with pytest.raises(ValueError, match="refill_tail must be True, False or 'auto'"):
+        fs.SingleShooting(refill_tail=2)
 
 
 def _forward_numpy(system):
@@ -278,6 +281,26 @@ def test_nearest_solved_lane_by_endpoints_and_time_of_motion():
     assert fs.nearest_solved(points, durations, np.array([], int), np.array([2])).tolist() == [-1]
     with pytest.raises(ValueError, match="neighbour_rounds must be an integer >= 0"):
         fs.SingleShooting(neighbour_rounds=-1)
+
+
+def test_nearest_solved_equals_every_distance_compared():
+    """The k-d tree's neighbours are those of comparing every distance (random study-like
+    points in 4-D, two times of motion, a duplicated solved point for a tie)."""
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-1.0, 1.0, (600, 4))
+    points[7] = points[3]  # lanes 3 and 7 (both solved) tie for every lane
+    durations = np.where(rng.uniform(size=600) < 0.3, 5.0, 4.0)
+    durations[7] = durations[3]
+    solved = np.flatnonzero(rng.uniform(size=600) < 0.7)
+    solved = np.union1d(solved, [3, 7])
+    lanes = np.setdiff1d(np.arange(600), solved)
+    dist = np.linalg.norm(points[lanes, None] - points[None, solved], axis=-1)
+    dist = np.where(durations[lanes, None] == durations[None, solved], dist, np.inf)
+    expected = solved[np.argmin(dist, axis=1)]  # argmin: the first, the lowest index, of a tie
+    np.testing.assert_array_equal(fs.nearest_solved(points, durations, solved, lanes), expected)
+    lone = np.array([solved[0]])  # one solved lane: the tree's single-neighbour query
+    same = durations[lanes] == durations[lone[0]]
+    np.testing.assert_array_equal(fs.nearest_solved(points, durations, lone, lanes), np.where(same, lone[0], -1))
 
 
 # A pair that the fast path and the continuation miss (pair 565 of the compare table's, 6 cm

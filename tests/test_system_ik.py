@@ -100,3 +100,36 @@ def test_ik_errors():
         inverse_kinematics(planar2(), [0.5, 0.3, 0.1])
     with pytest.raises(ValueError, match="contains NaN"):
         inverse_kinematics(planar2(), [np.nan, 0.3])
+
+
+@pytest.mark.parametrize("system", [planar2(), lemur4()], ids=["planar2", "lemur4"])
+def test_batched_ik_equals_one_point_at_a_time(system):
+    """``reachable_angles`` (vectorized for planar2) gives each point's angles and marks
+    exactly the points ``inverse_kinematics`` refuses (unreachable, stretched, folded,
+    NaN); ``initial_states`` stacks ``initial_state``."""
+    from ffjax.ik import initial_state, initial_states, reachable_angles
+
+    rng = np.random.default_rng(3)
+    lo, hi = (np.array([-0.4, -1.5]), np.array([1.8, 1.5])) if system.planar else (np.array([0.2, -0.8, -0.3]), np.array([1.4, 0.6, 1.2]))
+    points = rng.uniform(lo, hi, (400, system.n_task))
+    points[0, :] = np.nan
+    if system.planar:
+        points[1] = [0.327 + 1.22, 0.0]  # stretched: singular
+        points[2] = [0.327 + 0.02, 0.0]  # folded: singular
+    angles, ok = reachable_angles(system, points)
+    x0, ok0 = initial_states(system, points)
+    np.testing.assert_array_equal(ok, ok0)
+    refused = 0
+    for i, point in enumerate(points):
+        try:
+            theta, x = inverse_kinematics(system, point), initial_state(system, point)
+        except ValueError:
+            refused += 1
+            assert not ok[i] and np.all(np.isnan(angles[i])), i
+            continue
+        assert ok[i], i
+        np.testing.assert_allclose(angles[i], theta, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(x0[i], x, rtol=0, atol=1e-15)
+    assert 0 < refused < len(points) and ok.sum() == len(points) - refused
+    with pytest.raises(ValueError, match=rf"points must have shape \(B, {system.n_task}\)"):
+        reachable_angles(system, points[0])
