@@ -16,8 +16,9 @@ results equal a solve without slots to the bit (``tests/test_solver.py``).  One
 compilation per width and root finder.
 
 A run's last lanes (``tail``): once its running and queued lanes fit in a narrower width,
-the run goes on in calls of that width, its lanes moved into the first slots of the
-narrower arrays (host arrays: a copy), so that its last calls stop paying for idle slots.
+the run goes on in calls of that width, its lanes moved into slots of the narrower arrays
+(host arrays: a copy; dealt out over the devices), so that its last calls stop paying for
+idle slots.
 Every lane still makes the same trials, so its result is the same.  On one H200, of a
 20,000-pair chunk's 134 compiled calls of 5,000 slots, 58 ran with fewer than 1,250 lanes
 (most of the continuation's 72), and a call's time hardly depends on its running lanes
