@@ -19,7 +19,8 @@ A run's last lanes (``tail``): once its running and queued lanes fit in a narrow
 the run goes on in calls of that width, its lanes moved into slots of the narrower arrays
 (host arrays: a copy; dealt out over the devices), so that its last calls stop paying for
 idle slots.
-Every lane still makes the same trials, so its result is the same.  On one H200, of a
+Every lane still makes the same trials, so its result is the same to rounding (another
+width of a vmapped program may round its last bits otherwise).  On one H200, of a
 20,000-pair chunk's 134 compiled calls of 5,000 slots, 58 ran with fewer than 1,250 lanes
 (most of the continuation's 72), and a call's time hardly depends on its running lanes
 (the fast path's 90 ms, the continuation's 77 ms, the neighbour rounds' 85-110 ms; 2026-12-24,

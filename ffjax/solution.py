@@ -143,7 +143,9 @@ class SingleShooting:
     # A refilled-slot run's last lanes in narrower calls (``ffjax.slots.Tail``): once its
     # lanes fit in a quarter of the slots, the run goes on in calls of that quarter (a
     # second program per root finder, compiled ahead with the others and used once
-    # compiled).  The same trials per lane, so the same results (bitwise on a CPU).  "auto"
+    # compiled).  The same trials per lane, so the same results to rounding (bitwise on a
+    # CPU with lanes one at a time; 64 pairs in vmapped CPU slots of 16, then 4: the same
+    # paths, flags and iterations, 4 lanes' costs within 4.9e-13 relative).  "auto"
     # (the default): on an accelerator, where a call's time hardly depends on how many of
     # its slots still run (on a CPU, where refill is off by default, it would add a
     # compilation on the main thread).  Read on the host alone: not in the jit key.
