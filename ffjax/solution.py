@@ -673,9 +673,9 @@ def _submit_later_stages(static: _Static, x0, starts, goals, z: jax.ShapeDtypeSt
             d0 = None if dur is None else 0.0
             xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(s, lane_z), width, x0[0], goals[0], lane_z[0], d0)
             compile_ahead.submit(_advance, xs, gs, zs, fresh, state, it + config.refill_trials, ds, s)
-            tail = _slot_tail(s, width, lane_z, x0[0], goals[0], d0)
-            if tail is not None:
-                tails.append((s, tail.width))
+            narrow = _tail_width(s, width)
+            if narrow is not None:
+                tails.append((s, narrow))
         elif fast:  # the whole batch: the prepared guesses (device arrays), the batch's durations
             compile_ahead.submit(_shoot, x0, goals, z, s, None, dur)
         else:  # _robust_shooter's host arrays
@@ -1069,11 +1069,10 @@ def _slot_width(static: _Static, b: int) -> int:
     return _continuation_width(static.config, b, mesh_size(static.mesh))
 
 
-def _slot_tail(static: _Static, width: int, z: np.ndarray, x0: np.ndarray, goal: np.ndarray, duration) -> Tail | None:
-    """The narrower calls of a slot run of ``width`` slots (``SingleShooting.refill_tail``):
-    a quarter of them (a multiple of the devices that split ``width``), ready unless their
-    program is still being compiled ahead; ``None`` where off or no narrower.  ``z``
-    (1, m), ``x0``, ``goal`` and ``duration`` (or ``None``): one lane's, for the shapes."""
+def _tail_width(static: _Static, width: int) -> int | None:
+    """The width of a slot run's narrower last calls (``SingleShooting.refill_tail``): a
+    quarter of ``width`` (a multiple of the devices that split it); ``None`` where off or
+    no narrower."""
     flag = static.config.refill_tail
     if not (jax.default_backend() != "cpu" if flag == "auto" else flag):
         return None
@@ -1081,8 +1080,18 @@ def _slot_tail(static: _Static, width: int, z: np.ndarray, x0: np.ndarray, goal:
     narrow = -(-width // 4)
     if width % devices == 0:
         narrow = -(-narrow // devices) * devices
-    if narrow >= width:
+    return narrow if narrow < width else None
+
+
+def _slot_tail(static: _Static, width: int, z: np.ndarray, x0: np.ndarray, goal: np.ndarray, duration) -> Tail | None:
+    """The narrower calls of a slot run of ``width`` slots (:func:`_tail_width`), ready
+    unless their program is still being compiled ahead; ``None`` where off or no
+    narrower.  ``z`` (1, m), ``x0``, ``goal`` and ``duration`` (or ``None``): one lane's,
+    for the shapes."""
+    narrow = _tail_width(static, width)
+    if narrow is None:
         return None
+    devices = mesh_size(static.mesh)
     xs, gs, zs, fresh, state, it, ds = idle_slots(_lane_state(static, z), narrow, x0, goal, z[0], duration)
     stop_at = it + static.config.refill_trials
 
