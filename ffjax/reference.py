@@ -31,6 +31,14 @@ Array = jax.Array
 # its start value (or det J* changes sign, planar).  Spec §3.
 SINGULAR_RATIO = 0.05
 
+# ... or when its end effector ends farther than this from the goal (m): the RK4 steps
+# jumped across a singularity that the sampled conditioning did not show.  Of 4,000 seed-2
+# planar2 study pairs at 100 steps per phase (the study's ``reference_steps``), 20 whose
+# finer paths (400 steps) cross det J* = 0 were regular by their samples, with costs up to
+# 6e20 and final errors from 1.1e-4 m to 2.9 m; the regular paths whose cost agreed with
+# the 400-step one to 1e-3 ended within 1.2e-7 m of the goal.
+REACH_TOLERANCE = 1e-4
+
 
 def default_ramp(system: System, duration) -> Array:
     """Ramp time of the speed profile: 1.25 s planar (spec §4), ``T / 2`` spatial."""
@@ -89,7 +97,7 @@ class StraightLine:
     u: Array  # (K, n)
     cost: Array  # ()   integral of u^T u / 2
     peak_torque: Array  # ()   max |u_i|
-    singular: Array  # ()   bool, dynamically singular path
+    singular: Array  # ()   bool, dynamically singular path (or one that missed its goal: REACH_TOLERANCE)
     min_conditioning_ratio: Array  # () min over the path of cond / cond(start) (signed, planar)
     position_error: Array  # ()   |r_ee(T) - goal|
     velocity_error: Array  # ()   |v_ee(T)|
@@ -119,8 +127,9 @@ def straight_line(system: System, q0: Array, start: Array, goal: Array, duration
     cond = jax.vmap(lambda qq: conditioning(system, qq))(qs)
     ratio = cond / cond[0]
     min_ratio = jnp.min(jnp.where(jnp.isfinite(ratio), ratio, -jnp.inf))
-    singular = (min_ratio < SINGULAR_RATIO) | ~jnp.all(jnp.isfinite(qs)) | ~jnp.isfinite(cost)
     pos_err = jnp.linalg.norm(end_effector_position(system, qs[-1]) - goal)
+    singular = ((min_ratio < SINGULAR_RATIO) | ~jnp.all(jnp.isfinite(qs)) | ~jnp.isfinite(cost)
+                | ~(pos_err <= REACH_TOLERANCE))
     vel_err = jnp.linalg.norm(end_effector_velocity(system, qs[-1], qds[-1]))
     return StraightLine(
         t=ts, q=qs, qd=qds, u=us, cost=cost, peak_torque=jnp.max(jnp.abs(us)),

@@ -11,7 +11,8 @@ import pytest
 
 from ffjax import dynamics as dyn
 from ffjax.ik import initial_state
-from ffjax.reference import reference, straight_line
+from ffjax.reference import REACH_TOLERANCE, SINGULAR_RATIO, reference, straight_line
+from ffjax.study import random_pairs
 from ffjax.system import lemur4, planar2
 
 CASES = {
@@ -95,6 +96,19 @@ def test_singular_example_flagged_and_regular_example_not():
     assert ok["reference"] == "ok"
     assert ok["min_conditioning_ratio"] > 0.10
     assert ok["cost_straight"] > 0
+
+
+def test_path_that_jumps_a_singularity_between_samples_is_flagged():
+    """Seed-2 study pair 453: at the study's 100 RK4 steps per phase the sampled det J*
+    stays above 5 % of its start value (the steps jump across the singularity that 200
+    steps show as a change of sign), but the end effector ends far from the goal."""
+    system = planar2()
+    start, goal = random_pairs("planar2", 512, 2).reshape(-1, 2, 2)[453]
+    coarse, fine = run(system, start, goal, 100), run(system, start, goal, 200)
+    assert float(fine.min_conditioning_ratio) < 0.0  # singular by the conditioning rule
+    assert float(coarse.min_conditioning_ratio) > SINGULAR_RATIO  # which its samples missed
+    assert float(coarse.position_error) > 100 * REACH_TOLERANCE
+    assert bool(coarse.singular) and bool(fine.singular)
 
 
 def test_reference_rejects_bad_input():
