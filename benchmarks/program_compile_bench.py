@@ -18,6 +18,7 @@ in each lowered program (each is compiled by Triton apart).  The XLA options und
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -78,8 +79,6 @@ def study_programs(n: int, seed: int) -> list[tuple[str, object, tuple, dict]]:
 def plain_prepare() -> None:
     """The straight line and the guess with their formulas not scalarized (the plain
     vmapped small-matrix functions): what the scalarization costs their compilation."""
-    import functools
-
     from ffjax import guess, reference
 
     for module in (guess, reference):
