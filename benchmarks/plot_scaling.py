@@ -65,6 +65,8 @@ def main():
         ax.loglog([r["n"] for r in runs_one], [r["summary"]["pairs_per_s"] for r in runs_one], "^:",
                   label=f"{study['device'].split(' (')[0]}, ffjax study (jax {study['jax']}, {study['commit']}), "
                         "with compilation")
+    # issue 7's target: 100,000 planar2 pairs in under 60 s on one H100, compilation included
+    ax.loglog([1e5], [1e5 / 60.0], "k*", markersize=11, label="target: 100,000 pairs in 60 s on one H100, with compilation")
     ax.set_xlabel("pairs solved in one call (batch)")
     ax.set_ylabel("pairs / s")
     ax.set_title("planar2, T = 4 s, 200 RK4 steps, robust mode on")
