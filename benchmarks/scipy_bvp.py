@@ -34,8 +34,23 @@ from ffjax.solution import make_problem
 from ffjax.system import System
 
 
+def boundary_conditions(system: System, duration: float):
+    """``(ya, yb, nu, x0, goal) -> [x(0) - x0, psi(x(tf)), lam(tf) - (d psi/dx)^T nu]``."""
+    nx = 2 * system.n_q
+
+    def bc(ya, yb, nu, x0, goal):
+        p = make_problem(system, x0, goal, duration)
+        xf, lf = yb[:nx], yb[nx:]
+        return jnp.concatenate([ya[:nx] - x0, ocp.terminal_function(p, xf), lf - ocp.transversality(p, xf, nu)])
+
+    return bc
+
+
 class BvpCallbacks:
     """jit-compiled, mesh-vectorized callbacks for one system and duration."""
+
+    pad_mesh = True  # meshes padded to buckets: one compilation per bucket
+    to_input = staticmethod(jnp.asarray)
 
     def __init__(self, system: System, duration: float, reference_steps: int = 100, jacobian: str = "fd"):
         self.system, self.duration = system, float(duration)
@@ -63,11 +78,7 @@ class BvpCallbacks:
 
             return jnp.transpose(jax.lax.map(col, jnp.arange(y.shape[0])), (1, 0, 2))
 
-        def bc(ya, yb, nu, x0, goal):
-            p = make_problem(system, x0, goal, duration)
-            xf, lf = yb[:nx], yb[nx:]
-            return jnp.concatenate([ya[:nx] - x0, ocp.terminal_function(p, xf), lf - ocp.transversality(p, xf, nu)])
-
+        bc = boundary_conditions(system, duration)
         bc_jac = jax.jacfwd(bc, argnums=(0, 1, 2))
 
         def guess(x0, start, goal, t_mesh):
@@ -134,10 +145,80 @@ def _pad(t, y):
     return np.concatenate([t, np.full(b - m, t[-1])]), np.concatenate([y, np.repeat(y[:, -1:], b - m, axis=1)], axis=1)
 
 
-def solve_pair(cb: BvpCallbacks, x0, start, goal, nodes: int = 41, tol: float = 1e-6, max_nodes: int = 20000) -> dict:
-    """One pair: guess, solve_bvp, cost by Simpson's rule on the interpolant (2001 points)."""
+class NumpyBvpCallbacks:
+    """The same callbacks as :class:`BvpCallbacks` in plain numpy: the right-hand side, the
+    boundary conditions, their Jacobian and the running cost are ffjax's scalar programs
+    written out as numpy source (``benchmarks/numpy_codegen.py``), vectorized over the mesh
+    (no padding to buckets); ``d f / d y`` by the same forward differences, all 2 n_x
+    directions in one call over a mesh 2 n_x + 1 times as wide.  The guess (straight line,
+    linear-adjoint costates, RK4 extremal on the initial mesh) stays ffjax's jitted one, so
+    both formulations start from the same point; its time is reported apart (and its
+    compilation is ``self.jitted.compile()``'s)."""
+
+    pad_mesh = False
+    to_input = staticmethod(np.asarray)
+
+    def __init__(self, system: System, duration: float, reference_steps: int = 100):
+        from numpy_codegen import numpy_function
+
+        self.system, self.duration = system, float(duration)
+        self.jitted = BvpCallbacks(system, duration, reference_steps)
+        nx = 2 * system.n_q
+        self.nx, nk = nx, system.n_task
+        f64 = jnp.float64
+        scalar, ny = jax.ShapeDtypeStruct((), f64), jax.ShapeDtypeStruct((2 * nx,), f64)
+        base = make_problem(system, jnp.zeros(nx), jnp.zeros(nk), duration)
+        rhs1 = ocp.extremal_rhs_function(base)
+        t0 = time.perf_counter()
+        self.rhs, self.rhs_ops, _ = numpy_function(rhs1, scalar, ny)
+
+        bc = boundary_conditions(system, duration)
+        bc_avals = (ny, ny, jax.ShapeDtypeStruct((2 * nk,), f64), jax.ShapeDtypeStruct((nx,), f64),
+                    jax.ShapeDtypeStruct((nk,), f64))
+        self.bc, self.bc_ops, _ = numpy_function(bc, *bc_avals)
+        self.bc_jac, self.bc_jac_ops, _ = numpy_function(jax.jacfwd(bc, argnums=(0, 1, 2)), *bc_avals)
+        self.n_bc = jax.eval_shape(bc, *bc_avals).shape[0]
+
+        def running_cost(t, yy):
+            u = ocp.optimal_control(base, yy[:nx], yy[nx:], t)
+            return 0.5 * jnp.sum(u * u)
+
+        self.running, self.cost_ops, _ = numpy_function(running_cost, scalar, ny)
+        self.generate_s = time.perf_counter() - t0
+        self._guess = self.jitted._guess
+
+    def _f(self, t, y):
+        out = self.rhs(t, *y)
+        return np.stack(np.broadcast_arrays(*out))
+
+    def _jac(self, t, y):
+        n, m = y.shape
+        eps = 1e-7 * np.maximum(1.0, np.abs(y))
+        wide = np.repeat(y[:, None, :], n + 1, axis=1)  # (n, n + 1, m): column 0 unperturbed
+        wide[np.arange(n), np.arange(1, n + 1)] += eps
+        f = self._f(np.tile(t, n + 1), wide.reshape(n, -1)).reshape(n, n + 1, m)
+        return (f[:, 1:] - f[:, :1]) / eps[None]  # (n, n, m): d f_i / d y_j
+
+    def _bc(self, ya, yb, nu, x0, goal):
+        return np.array(self.bc(*ya, *yb, *nu, *x0, *goal), dtype=np.float64)
+
+    def _bc_jac(self, ya, yb, nu, x0, goal):
+        flat = np.array(self.bc_jac(*ya, *yb, *nu, *x0, *goal), dtype=np.float64)
+        n, ny, nn = self.n_bc, ya.shape[0], nu.shape[0]
+        a, b = n * ny, 2 * n * ny
+        return flat[:a].reshape(n, ny), flat[a:b].reshape(n, ny), flat[b:].reshape(n, nn)
+
+    def _cost(self, t, y):
+        return np.broadcast_to(self.running(t, *y)[0], t.shape)
+
+
+def solve_pair(cb, x0, start, goal, nodes: int = 41, tol: float = 1e-6, max_nodes: int = 20000) -> dict:
+    """One pair: guess, solve_bvp, cost by Simpson's rule on the interpolant (2001 points).
+    ``cb``: :class:`BvpCallbacks` or :class:`NumpyBvpCallbacks`."""
     t0 = time.perf_counter()
+    to, pad = cb.to_input, cb.pad_mesh
     x0j, sj, gj = (jnp.asarray(a, dtype=jnp.float64) for a in (x0, start, goal))
+    x0c, gc = to(x0j), to(gj)
     t_mesh = np.linspace(0.0, cb.duration, nodes)
     y0, nu0, cost_s, sing = (np.asarray(a) for a in cb._guess(x0j, sj, gj, jnp.asarray(t_mesh)))
     t_guess = time.perf_counter() - t0
@@ -146,25 +227,25 @@ def solve_pair(cb: BvpCallbacks, x0, start, goal, nodes: int = 41, tol: float = 
     def fun(t, y, p):
         counts["f"] += 1
         m = t.shape[0]
-        tp, yp = _pad(t, y)
-        return np.asarray(cb._f(jnp.asarray(tp), jnp.asarray(yp)))[:, :m]
+        tp, yp = _pad(t, y) if pad else (t, y)
+        return np.asarray(cb._f(to(tp), to(yp)))[:, :m]
 
     def fun_jac(t, y, p):
         counts["jac"] += 1
         m = t.shape[0]
-        tp, yp = _pad(t, y)
-        return np.asarray(cb._jac(jnp.asarray(tp), jnp.asarray(yp)))[:, :, :m], np.zeros((y.shape[0], p.shape[0], m))
+        tp, yp = _pad(t, y) if pad else (t, y)
+        return np.asarray(cb._jac(to(tp), to(yp)))[:, :, :m], np.zeros((y.shape[0], p.shape[0], m))
 
     def bc(ya, yb, p):
         counts["bc"] += 1
-        return np.asarray(cb._bc(jnp.asarray(ya), jnp.asarray(yb), jnp.asarray(p), x0j, gj))
+        return np.asarray(cb._bc(to(ya), to(yb), to(p), x0c, gc))
 
     def bc_jac(ya, yb, p):
-        return tuple(np.asarray(a) for a in cb._bc_jac(jnp.asarray(ya), jnp.asarray(yb), jnp.asarray(p), x0j, gj))
+        return tuple(np.asarray(a) for a in cb._bc_jac(to(ya), to(yb), to(p), x0c, gc))
 
     res = solve_bvp(fun, bc, t_mesh, y0, p=nu0, fun_jac=fun_jac, bc_jac=bc_jac, tol=tol, max_nodes=max_nodes)
     tt = np.linspace(0.0, cb.duration, 2001)
-    lu = np.asarray(cb._cost(jnp.asarray(tt), jnp.asarray(res.sol(tt))))
+    lu = np.asarray(cb._cost(to(tt), to(res.sol(tt))))
     hstep = tt[1] - tt[0]
     cost = hstep / 3 * (lu[0] + lu[-1] + 4 * lu[1:-1:2].sum() + 2 * lu[2:-1:2].sum())
     wall = time.perf_counter() - t0
