@@ -61,7 +61,7 @@ def _integer_pow(a: str, y: int) -> str:
 
 
 class _Writer:
-    """Source lines of one function; values named ``v0, v1, ...``."""
+    """Source lines of one function; values named ``v1, v2, ...``, inputs ``x0, x1, ...``."""
 
     def __init__(self):
         self.lines: list[str] = []
@@ -85,11 +85,8 @@ class _Writer:
             sub = next((p[k] for k in _SUBJAXPR_PARAMS if k in p), None)
             if sub is not None:  # nested jit / custom derivative: inline
                 inner = getattr(sub, "jaxpr", sub)
-                sub_consts = []
-                for c in getattr(sub, "consts", ()):
-                    sub_consts.append(_literal(c))
                 sub_env = dict(zip(inner.invars, args))
-                self.emit(inner, sub_env, sub_consts)
+                self.emit(inner, sub_env, [_literal(c) for c in getattr(sub, "consts", ())])
                 for v, w in zip(eqn.outvars, inner.outvars):
                     env[v] = _literal(w.val) if isinstance(w, Literal) else sub_env[w]
                 continue
