@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -33,7 +32,9 @@ import numpy as np  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-RESULTS = os.path.join(HERE, "results")
+
+import results_file  # noqa: E402
+from results_file import RESULTS  # noqa: E402
 
 
 def check(np_cb, jit_cb, m: int = 100, seed: int = 0) -> dict:
@@ -82,8 +83,7 @@ def main():
     agreement = check(np_cb, jit_cb)
     print("setup", setup, "\nagreement", agreement, flush=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE).stdout.strip()
-    res = dict(date=time.strftime("%Y-%m-%d %H:%M"), commit=commit, machine=f"{platform.machine()} {os.cpu_count()} cores",
-               python=platform.python_version(), jax=jax.__version__, command="PYTHONPATH=. .venv/bin/python "
+    res = dict(results_file.machine(), commit=commit, command="PYTHONPATH=. .venv/bin/python "
                "benchmarks/numpy_bvp_bench.py " + " ".join(sys.argv[1:]), setup=setup, agreement=agreement, pairs=[])
     for i, p in enumerate(pairs):
         x0 = initial_state(system, p[:2])
@@ -104,7 +104,8 @@ def main():
 
 def write_markdown(res: dict, path: str) -> None:
     rows = res["pairs"]
-    lines = [f"# solve_bvp: jitted callbacks against generated plain numpy ({res['date']}, {res['machine']}, "
+    where = f"{res['machine']}, {res['cpus']} cores" if "cpus" in res else res["machine"]
+    lines = [f"# solve_bvp: jitted callbacks against generated plain numpy ({res['date']}, {where}, "
              f"Python {res['python']}, jax {res['jax']}, commit {res['commit']})", "", f"`{res['command']}`", "",
              "| callbacks | pairs | success | setup s | solve s per pair, mean (median) | guess s per pair | f calls / Jacobian calls per pair, mean | numpy ÷ jitted, solve time |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -58,8 +58,8 @@ class BvpCallbacks:
         self.nx = 2 * nq
         nx = self.nx
         zero_goal = jnp.zeros(system.n_task)
-        base = make_problem(system, jnp.zeros(nx), zero_goal, duration)
-        rhs1 = ocp.extremal_rhs_function(base)
+        self.base = base = make_problem(system, jnp.zeros(nx), zero_goal, duration)
+        self.rhs1 = rhs1 = ocp.extremal_rhs_function(base)  # the scalarized (t, y) -> dy/dt
 
         def f_cols(t, y):  # y (2 nx, m)
             return jax.vmap(rhs1, in_axes=(0, 1), out_axes=1)(t, y)
@@ -167,10 +167,9 @@ class NumpyBvpCallbacks:
         self.nx, nk = nx, system.n_task
         f64 = jnp.float64
         scalar, ny = jax.ShapeDtypeStruct((), f64), jax.ShapeDtypeStruct((2 * nx,), f64)
-        base = make_problem(system, jnp.zeros(nx), jnp.zeros(nk), duration)
-        rhs1 = ocp.extremal_rhs_function(base)
+        base = self.jitted.base
         t0 = time.perf_counter()
-        self.rhs, self.rhs_ops, _ = numpy_function(rhs1, scalar, ny)
+        self.rhs, self.rhs_ops, _ = numpy_function(self.jitted.rhs1, scalar, ny)
 
         bc = boundary_conditions(system, duration)
         bc_avals = (ny, ny, jax.ShapeDtypeStruct((2 * nk,), f64), jax.ShapeDtypeStruct((nx,), f64),
